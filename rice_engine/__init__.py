@@ -1,0 +1,20 @@
+"""RICE: refine instance masks of unseen objects in cluttered RGB-D scenes (CoRL 2021).
+
+The engine is numpy in, numpy out. ``Refiner`` (which imports torch) is loaded
+lazily so that light users of the types (the API process) stay light.
+"""
+
+from .types import ALL_OPS, Frame, InputError, Intrinsics, ObjectInfo, RefineParams, RefineResult, TreeStats
+
+__version__ = "0.1.0"
+
+__all__ = ["Frame", "Intrinsics", "InputError", "ObjectInfo", "Refiner", "RefineParams", "RefineResult",
+           "TreeStats", "ALL_OPS", "__version__"]
+
+
+def __getattr__(name: str):
+    if name == "Refiner":
+        from .refiner import Refiner
+
+        return Refiner
+    raise AttributeError(f"module 'rice_engine' has no attribute {name!r}")

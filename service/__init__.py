@@ -1,0 +1,1 @@
+"""The RICE refinement microservice (REST + gRPC in front of a worker pool)."""
