@@ -1,0 +1,178 @@
+"""Per-frame encoding of masks, union masks and background nodes, with a content cache.
+
+The backbone runs once per frame. Every mask (a node), mask pair (an edge:
+the union mask) and background node is encoded by the Node Encoder streams
+and its heads; results are cached under the mask content key for the whole
+frame, so a mask that a perturbation did not touch is never encoded twice.
+
+``cache=False`` reproduces the reference behaviour (every graph encoded from
+scratch). Both modes give bit-identical encodings: crops always go through
+the networks in zero-padded chunks of one fixed size, and a sample's result
+does not depend on the other samples of its chunk.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional, Sequence, Union
+
+import numpy as np
+import torch
+
+from .graph import Mask, SegGraph, crop_image, crop_mask
+from .nets.backbone import pick_level
+from .nets.model import RiceNets
+from .nets.roi import roi_crop_multilevel
+
+
+@dataclass
+class Entry:
+    delete: torch.Tensor  # [Dd] DeleteNet embedding
+    sgs: torch.Tensor  # [d] SGS-Net embedding
+    split: Optional[np.ndarray] = None  # float32 [s, s] boundary probability × mask crop
+    box: Optional[tuple[float, float, float, float]] = None  # crop box (x0, y0, x1, y1)
+
+
+@dataclass(frozen=True)
+class Item:
+    """Something to encode: a mask (node), a pair (edge / merge union) or a background node."""
+
+    key: object
+    box: tuple[float, float, float, float]
+    mask: np.ndarray  # float32 [s, s]
+    level: int
+    need_split: bool
+
+
+class FrameEncoder:
+    def __init__(self, nets: RiceNets, rgb: np.ndarray, xyz: np.ndarray, *, device: torch.device,
+                 cache: bool = True, chunk: int = 16):
+        self.nets = nets
+        self.cfg = nets.cfg
+        self.device = device
+        self.cache_enabled = cache
+        self.chunk = chunk
+        self.hw = (int(rgb.shape[0]), int(rgb.shape[1]))
+        self.xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+        self.valid = np.isfinite(self.xyz).all(axis=2) & (self.xyz[..., 2] > 0)
+        self.xyz[~self.valid] = 0.0
+        self.entries: dict[object, Entry] = {}
+        self.hits = 0
+        self.misses = 0
+        self.net_time = 0.0
+        self.crops_encoded = 0
+        t = time.perf_counter()
+        with torch.inference_mode():
+            x = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).to(device=device, dtype=torch.float32)
+            self.features = nets.frame_features(x[None])
+        self.backbone_time = time.perf_counter() - t
+
+    # ------------------------------------------------------------------ keys and items
+    @staticmethod
+    def pair_key(a: Mask, b: Mask) -> tuple:
+        return ("pair",) + tuple(sorted((a.key, b.key)))
+
+    @staticmethod
+    def bg_key(g: SegGraph) -> tuple:
+        return ("bg", g.foreground_key)
+
+    def _level(self, mask: Mask) -> int:
+        y0, x0, y1, x1 = mask.box
+        return int(pick_level(torch.tensor([[x1 - x0, y1 - y0]]))[0])
+
+    def mask_item(self, m: Mask, need_split: bool) -> Item:
+        box = m.crop_box(self.cfg.padding)
+        return Item(m.key, box, crop_mask(m, box, self.cfg.crop), self._level(m), need_split)
+
+    def pair_item(self, a: Mask, b: Mask, need_split: bool) -> Item:
+        u = a.union(b)
+        box = u.crop_box(self.cfg.padding)
+        return Item(self.pair_key(a, b), box, crop_mask(u, box, self.cfg.crop), self._level(u), need_split)
+
+    def bg_item(self, g: SegGraph) -> Item:
+        h, w = self.hw
+        box = (0.0, 0.0, float(w), float(h))
+        bg = (g.labels == 0)[..., None].astype(np.float32)
+        return Item(self.bg_key(g), box, crop_image(bg, box, self.cfg.crop)[..., 0], 3, False)
+
+    # ------------------------------------------------------------------ encoding
+    def _xyz_crop(self, item: Item) -> np.ndarray:
+        """[3, s, s] XYZ crop centred on the median valid point under the mask (invalid → 0)."""
+        xyz = crop_image(self.xyz, item.box, self.cfg.crop)  # [s, s, 3]
+        ok = (xyz[..., 2] > 0)
+        sel = ok & (item.mask > 0.5)
+        if sel.any():
+            centre = np.median(xyz[sel], axis=0)
+        elif ok.any():
+            centre = np.median(xyz[ok], axis=0)
+        else:
+            centre = np.zeros(3, np.float32)
+        out = np.where(ok[..., None], xyz - centre, 0.0).astype(np.float32)
+        return out.transpose(2, 0, 1)
+
+    def _run(self, items: Sequence[Item]) -> list[Entry]:
+        """Encode items through the networks in fixed-size, zero-padded chunks."""
+        out: list[Entry] = []
+        s = self.cfg.crop
+        t = time.perf_counter()
+        with torch.inference_mode():
+            for start in range(0, len(items), self.chunk):
+                part = list(items[start:start + self.chunk])
+                n = len(part)
+                boxes = torch.tensor([it.box for it in part], dtype=torch.float32)
+                levels = torch.tensor([it.level for it in part], dtype=torch.int64)
+                feat = roi_crop_multilevel(self.features, boxes.to(self.device), levels.to(self.device), self.hw, s)
+                xyz = torch.from_numpy(np.stack([self._xyz_crop(it) for it in part]))
+                msk = torch.from_numpy(np.stack([it.mask for it in part]))[:, None]
+                pad = self.chunk - n
+                if pad:
+                    feat = torch.cat([feat, feat.new_zeros((pad,) + feat.shape[1:])])
+                    xyz = torch.cat([xyz, xyz.new_zeros((pad,) + xyz.shape[1:])])
+                    msk = torch.cat([msk, msk.new_zeros((pad,) + msk.shape[1:])])
+                need_split = any(it.need_split for it in part)
+                res = self.nets.encode(feat, xyz.to(self.device), msk.to(self.device), need_split=need_split)
+                prob = torch.sigmoid(res["split"][:, 0]).cpu().numpy() if need_split else None
+                dele = res["delete"].cpu()
+                sgs = res["sgs"].cpu()
+                for i, it in enumerate(part):
+                    split = (prob[i] * it.mask).astype(np.float32) if (prob is not None and it.need_split) else None
+                    out.append(Entry(dele[i], sgs[i], split, it.box))
+        self.net_time += time.perf_counter() - t
+        self.crops_encoded += len(items)
+        return out
+
+    def ensure(self, items: Sequence[Item], scratch: Optional[dict] = None) -> dict[object, Entry]:
+        """Entries for ``items``. Cached mode: look up / fill the frame cache. Uncached mode: encode
+        every item into ``scratch`` (a per-graph dictionary), as if the graph were new."""
+        store = self.entries if self.cache_enabled else (scratch if scratch is not None else {})
+        todo: list[Item] = []
+        seen: set = set()
+        for it in items:
+            e = store.get(it.key)
+            if e is not None and (e.split is not None or not it.need_split):
+                self.hits += 1
+                continue
+            if it.key in seen:
+                continue
+            seen.add(it.key)
+            todo.append(it)
+        self.misses += len(todo)
+        for it, e in zip(todo, self._run(todo)):
+            store[it.key] = e
+        return store
+
+    # ------------------------------------------------------------------ graph-level helpers
+    def graph_items(self, g: SegGraph, need_split: bool = False) -> list[Item]:
+        """Every item SGS-Net needs for graph ``g``: its masks, its edges' union masks, its background."""
+        items = [self.mask_item(m, need_split) for m in g.masks]
+        items += [self.pair_item(g.masks[i], g.masks[j], False) for i, j in g.edges]
+        items.append(self.bg_item(g))
+        return items
+
+    def new_scope(self) -> Optional[dict]:
+        """A scratch store for one graph in uncached mode (None in cached mode)."""
+        return None if self.cache_enabled else {}
+
+    def store(self, scope: Optional[dict]) -> dict:
+        return self.entries if scope is None else scope

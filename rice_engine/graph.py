@@ -1,0 +1,210 @@
+"""Segmentation graphs: masks as compact, hashable nodes; crops; adjacency.
+
+A ``Mask`` stores its tight box and the bits inside it, plus a content key
+(BLAKE2b of box and bits) under which its network encodings are cached for the
+whole frame. A ``SegGraph`` is an immutable tuple of disjoint masks (the
+background node is implicit: every pixel no mask covers); its edges are the
+mask pairs whose set distance is ≤ ``edge_distance`` px (paper: 10 px).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Iterable, Optional
+
+import numpy as np
+
+from .ops.merge import neighbour_pairs, touching_pairs
+
+Box = tuple[int, int, int, int]  # y0, x0, y1, x1 (exclusive)
+
+
+def _key(box: Box, bits: np.ndarray) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.asarray(box, dtype=np.int32).tobytes())
+    h.update(np.packbits(bits, axis=None).tobytes())
+    return h.digest()
+
+
+@dataclass(frozen=True, eq=False)
+class Mask:
+    box: Box
+    bits: np.ndarray  # bool [y1-y0, x1-x0]
+    key: bytes
+    area: int
+    origin: str = "initial"  # initial | split | merge | add
+
+    @classmethod
+    def from_bits(cls, box: Box, bits: np.ndarray, origin: str = "initial") -> Optional["Mask"]:
+        """Trims ``bits`` to its tight box; None if empty."""
+        ys = np.flatnonzero(bits.any(axis=1))
+        if ys.size == 0:
+            return None
+        xs = np.flatnonzero(bits.any(axis=0))
+        y0, x0 = box[0] + int(ys[0]), box[1] + int(xs[0])
+        b = np.ascontiguousarray(bits[ys[0]:ys[-1] + 1, xs[0]:xs[-1] + 1], dtype=bool)
+        tb = (y0, x0, y0 + b.shape[0], x0 + b.shape[1])
+        return cls(tb, b, _key(tb, b), int(b.sum()), origin)
+
+    @classmethod
+    def from_full(cls, full: np.ndarray, origin: str = "initial") -> Optional["Mask"]:
+        return cls.from_bits((0, 0, full.shape[0], full.shape[1]), full.astype(bool, copy=False), origin)
+
+    def full(self, hw: tuple[int, int]) -> np.ndarray:
+        out = np.zeros(hw, dtype=bool)
+        y0, x0, y1, x1 = self.box
+        out[y0:y1, x0:x1] = self.bits
+        return out
+
+    def paint(self, canvas: np.ndarray, value) -> None:
+        y0, x0, y1, x1 = self.box
+        canvas[y0:y1, x0:x1][self.bits] = value
+
+    def union(self, other: "Mask", origin: str = "merge") -> "Mask":
+        y0, x0 = min(self.box[0], other.box[0]), min(self.box[1], other.box[1])
+        y1, x1 = max(self.box[2], other.box[2]), max(self.box[3], other.box[3])
+        bits = np.zeros((y1 - y0, x1 - x0), dtype=bool)
+        for m in (self, other):
+            bits[m.box[0] - y0:m.box[2] - y0, m.box[1] - x0:m.box[3] - x0] |= m.bits
+        out = Mask.from_bits((y0, x0, y1, x1), bits, origin)
+        assert out is not None
+        return out
+
+    def iou(self, other: "Mask") -> float:
+        if self.key == other.key:
+            return 1.0
+        y0, x0 = max(self.box[0], other.box[0]), max(self.box[1], other.box[1])
+        y1, x1 = min(self.box[2], other.box[2]), min(self.box[3], other.box[3])
+        if y1 <= y0 or x1 <= x0:
+            return 0.0
+        a = self.bits[y0 - self.box[0]:y1 - self.box[0], x0 - self.box[1]:x1 - self.box[1]]
+        b = other.bits[y0 - other.box[0]:y1 - other.box[0], x0 - other.box[1]:x1 - other.box[1]]
+        inter = int(np.count_nonzero(a & b))
+        return inter / float(self.area + other.area - inter)
+
+    def crop_box(self, padding: float) -> tuple[float, float, float, float]:
+        """Square box (x0, y0, x1, y1; float, exclusive) centred on the mask, side = max(h, w)·(1 + 2·padding).
+
+        Not clipped to the image: pixels outside sample as zeros, so every crop keeps its aspect ratio.
+        """
+        y0, x0, y1, x1 = self.box
+        side = max(y1 - y0, x1 - x0) * (1.0 + 2.0 * padding)
+        cy, cx = (y0 + y1) / 2.0, (x0 + x1) / 2.0
+        return (cx - side / 2.0, cy - side / 2.0, cx + side / 2.0, cy + side / 2.0)
+
+
+def sample_grid(box: tuple[float, float, float, float], size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-pixel row and column indices (int, may lie outside the image) of a size×size crop of box."""
+    x0, y0, x1, y1 = box
+    t = (np.arange(size) + 0.5) / size
+    xs = np.floor(x0 + t * (x1 - x0)).astype(np.int64)
+    ys = np.floor(y0 + t * (y1 - y0)).astype(np.int64)
+    return ys, xs
+
+
+def crop_mask(mask: Mask, box: tuple[float, float, float, float], size: int) -> np.ndarray:
+    """float32 [size, size] nearest crop of ``mask`` over ``box`` (zeros outside the mask)."""
+    ys, xs = sample_grid(box, size)
+    ry = ys - mask.box[0]
+    rx = xs - mask.box[1]
+    vy = (ry >= 0) & (ry < mask.bits.shape[0])
+    vx = (rx >= 0) & (rx < mask.bits.shape[1])
+    out = np.zeros((size, size), dtype=np.float32)
+    sub = mask.bits[np.ix_(ry[vy], rx[vx])]
+    out[np.ix_(vy, vx)] = sub
+    return out
+
+
+def crop_image(img: np.ndarray, box: tuple[float, float, float, float], size: int) -> np.ndarray:
+    """Nearest crop [size, size, C] of an H×W×C image over ``box`` (zeros outside the image)."""
+    ys, xs = sample_grid(box, size)
+    h, w = img.shape[:2]
+    vy = (ys >= 0) & (ys < h)
+    vx = (xs >= 0) & (xs < w)
+    out = np.zeros((size, size) + img.shape[2:], dtype=img.dtype)
+    out[np.ix_(vy, vx)] = img[np.ix_(ys[vy], xs[vx])]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class SegGraph:
+    """An immutable segmentation: disjoint object masks over an H×W frame."""
+
+    masks: tuple[Mask, ...]
+    hw: tuple[int, int]
+    edge_distance: int = 10
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @classmethod
+    def from_labels(cls, labels: np.ndarray, min_size: int = 1, edge_distance: int = 10) -> "SegGraph":
+        """One node per label id > 0 with at least ``min_size`` pixels (ids in increasing order)."""
+        from scipy import ndimage
+
+        labels = np.asarray(labels)
+        ids = np.unique(labels)
+        ids = ids[ids != 0]
+        masks: list[Mask] = []
+        if ids.size:
+            lut = np.zeros(int(ids.max()) + 1, dtype=np.int32)
+            lut[ids] = np.arange(1, ids.size + 1)
+            dense = lut[labels]
+            for i, sl in enumerate(ndimage.find_objects(dense), start=1):
+                if sl is None:
+                    continue
+                bits = dense[sl] == i
+                n = int(bits.sum())
+                if n < min_size:
+                    continue
+                m = Mask.from_bits((sl[0].start, sl[1].start, sl[0].stop, sl[1].stop), bits)
+                if m is not None:
+                    masks.append(m)
+        return cls(tuple(masks), (int(labels.shape[0]), int(labels.shape[1])), edge_distance)
+
+    def replace(self, masks: Iterable[Mask]) -> "SegGraph":
+        return SegGraph(tuple(masks), self.hw, self.edge_distance)
+
+    def __len__(self) -> int:
+        return len(self.masks)
+
+    @cached_property
+    def keyset(self) -> frozenset:
+        return frozenset(m.key for m in self.masks)
+
+    @cached_property
+    def labels(self) -> np.ndarray:
+        """uint16 H×W, mask i painted as i + 1."""
+        out = np.zeros(self.hw, dtype=np.uint16)
+        for i, m in enumerate(self.masks):
+            m.paint(out, i + 1)
+        return out
+
+    @cached_property
+    def foreground_key(self) -> bytes:
+        """Content key of the background node (the complement of the union of masks)."""
+        return hashlib.blake2b(np.packbits(self.labels > 0).tobytes(), digest_size=16).digest()
+
+    @cached_property
+    def edges(self) -> list[tuple[int, int]]:
+        """Undirected mask-index pairs (i < j) within ``edge_distance`` px."""
+        if len(self.masks) < 2:
+            return []
+        return [(int(a) - 1, int(b) - 1) for a, b in neighbour_pairs(self.labels, self.edge_distance)]
+
+    @cached_property
+    def touching(self) -> list[tuple[int, int]]:
+        """Undirected mask-index pairs that touch (1 px, 8-connectivity): merge candidates."""
+        if len(self.masks) < 2:
+            return []
+        return [(int(a) - 1, int(b) - 1) for a, b in touching_pairs(self.labels, 1)]
+
+    @property
+    def num_nodes(self) -> int:
+        """Graph nodes including the background node (what the budget counts)."""
+        return len(self.masks) + 1
+
+    @property
+    def num_edges(self) -> int:
+        """Directed edges (both directions of each pair), as the budget counts them."""
+        return 2 * len(self.edges)

@@ -1,0 +1,46 @@
+"""Network configuration: widths and sizes are settings (CPU inference wants them small)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    crop: int = 64  # h = w of node crops (paper: 64)
+    feat_channels: int = 32  # backbone adapter width: channels of the RGB-feature stream input
+    # per stream: widths of block1, block2, block3 (two 3×3 convs each, then 2×2 max-pool) and the 7th conv
+    rgb_widths: tuple[int, int, int, int] = (16, 32, 64, 64)
+    xyz_widths: tuple[int, int, int, int] = (16, 32, 64, 64)
+    mask_widths: tuple[int, int, int, int] = (8, 16, 32, 32)
+    stream_hidden: tuple[int, int] = (256, 128)  # stream MLP hidden sizes (paper: 1024, 512)
+    embed: int = 128  # per-stream embedding (paper: 128)
+    decoder_widths: tuple[int, int, int] = (64, 32, 16)  # SplitNet decoder stages at 16, 32, 64 px
+    delete_hidden: tuple[int, int] = (256, 256)  # paper: 512, 512
+    sgs_dim: int = 128
+    sgs_layers: int = 4
+    sgs_groups: int = 8
+    padding: float = 0.25  # crop padding, fraction of the square side on each side
+    edge_distance: int = 10  # px, graph edges (set distance)
+    modality_tune_blocks: int = 1  # stem + this many MBConv blocks are tuned during training
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "NetConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in known}
+        return cls(**kw)
+
+
+def gn(channels: int, max_groups: int = 8):
+    """GroupNorm with the largest group count ≤ max_groups that divides ``channels``."""
+    import torch.nn as nn
+
+    g = min(max_groups, channels)
+    while channels % g:
+        g -= 1
+    return nn.GroupNorm(g, channels)

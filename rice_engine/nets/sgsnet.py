@@ -1,0 +1,88 @@
+"""SGS-Net: scores a segmentation graph in [0, 1] (paper section 3.4 and appendix).
+
+Node features v⁰ and edge features e⁰ come from the Node Encoder streams (own
+MLP heads and a fusion MLP). L Residual GraphNet Layers:
+
+    e_ij ← ReLU(e_ij + φ_e([v_i, v_j, e_ij]))
+    v_i  ← ReLU(v_i + φ_v2([mean_{(i,j)∈E} φ_v1([e_ij, v_j]), v_i]))
+
+then s_G = σ(φ_o([mean_i v_i, mean_ij e_ij])). Graphs are batched by
+concatenating nodes and edges with ``node_graph`` / ``edge_index`` tensors
+(plain ``index_add_``, no graph library).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from .config import NetConfig, gn
+from .node_encoder import mlp
+
+
+def gn_mlp(sizes: list[int], groups: int, last_plain: bool = True) -> nn.Sequential:
+    """Linear → GroupNorm → ReLU per hidden layer; the last layer is plain Linear if last_plain."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or not last_plain:
+            layers += [gn(sizes[i + 1], groups), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers)
+
+
+def segment_mean(x: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
+    """Mean of rows of x [M, D] grouped by index [M] into n groups (0 for empty groups)."""
+    out = x.new_zeros((n, x.shape[1]))
+    if x.shape[0] == 0:
+        return out
+    out.index_add_(0, index, x)
+    cnt = x.new_zeros((n,)).index_add_(0, index, x.new_ones((x.shape[0],)))
+    return out / cnt.clamp(min=1).unsqueeze(1)
+
+
+class ResidualGraphLayer(nn.Module):
+    def __init__(self, d: int, groups: int):
+        super().__init__()
+        self.phi_e = gn_mlp([3 * d, 2 * d, 2 * d, d], groups)
+        self.phi_v1 = gn_mlp([2 * d, 2 * d, 2 * d], groups, last_plain=False)
+        self.phi_v2 = gn_mlp([3 * d, 2 * d, d], groups)
+
+    def forward(self, v: torch.Tensor, e: torch.Tensor, edge_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if e.shape[0] == 0:
+            agg = v.new_zeros((v.shape[0], self.phi_v1[-2].num_channels))
+            return torch.relu(v + self.phi_v2(torch.cat([agg, v], 1))), e
+        src, dst = edge_index
+        e = torch.relu(e + self.phi_e(torch.cat([v[src], v[dst], e], 1)))
+        msg = self.phi_v1(torch.cat([e, v[dst]], 1))
+        agg = segment_mean(msg, src, v.shape[0])
+        v = torch.relu(v + self.phi_v2(torch.cat([agg, v], 1)))
+        return v, e
+
+
+class SGSNet(nn.Module):
+    def __init__(self, cfg: NetConfig, pooled_dims: list[int]):
+        super().__init__()
+        from .node_encoder import EmbeddingHead
+
+        d = cfg.sgs_dim
+        self.heads = EmbeddingHead(cfg, pooled_dims)
+        self.fuse = mlp([self.heads.out_dim, 2 * d, d])
+        self.layers = nn.ModuleList([ResidualGraphLayer(d, cfg.sgs_groups) for _ in range(cfg.sgs_layers)])
+        self.out = gn_mlp([2 * d, 2 * d, d, 1], cfg.sgs_groups)
+
+    def embed(self, pooled_feats: list[torch.Tensor]) -> torch.Tensor:
+        """Stream features of masks (nodes or union masks) → [B, d] SGS features (cacheable)."""
+        return self.fuse(self.heads(pooled_feats))
+
+    def forward(self, v: torch.Tensor, e: torch.Tensor, edge_index: torch.Tensor,
+                node_graph: torch.Tensor, num_graphs: int) -> torch.Tensor:
+        """v [Nn, d], e [Ne, d] (one row per directed edge), edge_index [2, Ne] into v,
+        node_graph [Nn] → logits [num_graphs]."""
+        for layer in self.layers:
+            v, e = layer(v, e, edge_index)
+        vm = segment_mean(v, node_graph, num_graphs)
+        if e.shape[0]:
+            em = segment_mean(e, node_graph[edge_index[0]], num_graphs)
+        else:
+            em = v.new_zeros((num_graphs, v.shape[1]))
+        return self.out(torch.cat([vm, em], 1)).squeeze(1)

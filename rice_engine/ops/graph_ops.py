@@ -1,0 +1,191 @@
+"""The four sampling operations on segmentation graphs (paper section 3.3).
+
+Each ``*_proposals`` function scores every possible perturbation of a graph
+with the SO-Nets (SplitNet, DeleteNet); ``make_child`` draws up to
+``params.perturbations`` of them with score ≥ ``params.threshold`` and applies
+them. Network outputs come from the frame's ``FrameEncoder`` (cached by mask
+content).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from ..graph import Mask, SegGraph, crop_mask
+from ..types import RefineParams
+from .add import add_candidates
+from .merge import merge_score
+from .select import draw_valid_perturbations
+from .split import sample_split
+
+
+@dataclass
+class Proposals:
+    op: str
+    scores: np.ndarray  # float[n]
+    payloads: list[Any] = field(default_factory=list)
+
+    def available(self, threshold: float) -> bool:
+        return bool(self.scores.size) and bool((self.scores >= threshold).any())
+
+
+def _mask_seed(seed: int, key: bytes) -> np.random.Generator:
+    return np.random.default_rng([seed & (2**63 - 1), int.from_bytes(key[:8], "little")])
+
+
+def upsample_pieces(crop_labels: np.ndarray, box: tuple[float, float, float, float], mask: Mask,
+                    min_size: int) -> Optional[list[Mask]]:
+    """Carry a crop-resolution split (int [s, s], 0 = cut/none) back onto ``mask``.
+
+    Each mask pixel takes the crop label it falls in; pixels on the cut take the label of the
+    nearest labelled pixel. Pieces under ``min_size`` px are dropped (the caller leaves their
+    pixels as background). None unless ≥ 2 pieces survive.
+    """
+    s = crop_labels.shape[0]
+    bx0, by0, bx1, by1 = box
+    y0, x0, y1, x1 = mask.box
+    ci = np.clip(np.floor((np.arange(y0, y1) + 0.5 - by0) * s / (by1 - by0)).astype(np.int64), 0, s - 1)
+    cj = np.clip(np.floor((np.arange(x0, x1) + 0.5 - bx0) * s / (bx1 - bx0)).astype(np.int64), 0, s - 1)
+    lab = crop_labels[ci[:, None], cj[None, :]].astype(np.int32)
+    lab[~mask.bits] = 0
+    labelled = lab > 0
+    if not labelled.any():
+        return None
+    holes = mask.bits & ~labelled
+    if holes.any():
+        _, (ir, ic) = ndimage.distance_transform_edt(~labelled, return_indices=True)
+        lab[holes] = lab[ir[holes], ic[holes]]
+    sizes = np.bincount(lab.ravel())
+    pieces = []
+    for k in range(1, sizes.size):
+        if sizes[k] >= min_size:
+            m = Mask.from_bits(mask.box, lab == k, "split")
+            if m is not None:
+                pieces.append(m)
+    return pieces if len(pieces) >= 2 else None
+
+
+class OpContext:
+    """What the operations need besides the graph: encoder, params, foreground, caches."""
+
+    def __init__(self, enc, params: RefineParams, foreground: Optional[np.ndarray]):
+        self.enc = enc
+        self.params = params
+        self.foreground = foreground
+        self.split_cache: dict[bytes, Optional[tuple[float, list[Mask]]]] = {}
+        self.add_cache: dict[bytes, list[Mask]] = {}
+        self.delete_calls = 0
+
+    # ----------------------------------------------------------------- split
+    def split_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
+        enc = self.enc
+        items = [enc.mask_item(m, True) for m in g.masks]
+        store = enc.ensure(items, scope)
+        scores = np.zeros(len(g.masks))
+        payloads: list[Any] = [None] * len(g.masks)
+        for i, (m, it) in enumerate(zip(g.masks, items)):
+            if enc.cache_enabled and m.key in self.split_cache:
+                cached = self.split_cache[m.key]
+            else:
+                e = store[it.key]
+                prop = sample_split(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key))
+                pieces = upsample_pieces(prop.labels, it.box, m, self.params.min_size) if prop is not None else None
+                cached = (prop.score, pieces) if pieces else None
+                if enc.cache_enabled:
+                    self.split_cache[m.key] = cached
+            if cached is not None:
+                scores[i], payloads[i] = cached
+        return Proposals("split", scores, payloads)
+
+    # ----------------------------------------------------------------- merge
+    def merge_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
+        enc = self.enc
+        pairs = g.touching
+        if not pairs:
+            return Proposals("merge", np.zeros(0))
+        items = [enc.pair_item(g.masks[i], g.masks[j], True) for i, j in pairs]
+        store = enc.ensure(items, scope)
+        s = enc.cfg.crop
+        scores = np.zeros(len(pairs))
+        for k, ((i, j), it) in enumerate(zip(pairs, items)):
+            mi = crop_mask(g.masks[i], it.box, s) > 0.5
+            mj = crop_mask(g.masks[j], it.box, s) > 0.5
+            scores[k] = merge_score(store[it.key].split, mi, mj)
+        return Proposals("merge", scores, list(pairs))
+
+    # ----------------------------------------------------------------- delete / add
+    def _delete_probs(self, masks: list[Mask], g: SegGraph, scope: Optional[dict]) -> np.ndarray:
+        enc = self.enc
+        if not masks:
+            return np.zeros(0)
+        items = [enc.mask_item(m, False) for m in masks] + [enc.bg_item(g)]
+        store = enc.ensure(items, scope)
+        v = torch.stack([store[it.key].delete for it in items[:-1]])
+        v_bg = store[items[-1].key].delete[None]
+        self.delete_calls += 1
+        with torch.inference_mode():
+            p = torch.sigmoid(enc.nets.delete(v.to(enc.device), v_bg.to(enc.device))).cpu().numpy()
+        return p.astype(np.float64)
+
+    def delete_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
+        return Proposals("delete", self._delete_probs(list(g.masks), g, scope))
+
+    def add_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
+        if self.foreground is None:
+            return Proposals("add", np.zeros(0))
+        key = g.foreground_key
+        cands = self.add_cache.get(key)
+        if cands is None:
+            cands = [m for m in (Mask.from_full(c, "add") for c in
+                                 add_candidates(self.foreground, g.labels, self.params.min_size)) if m is not None]
+            self.add_cache[key] = cands
+        if not cands:
+            return Proposals("add", np.zeros(0))
+        return Proposals("add", 1.0 - self._delete_probs(cands, g, scope), list(cands))
+
+    def proposals(self, op: str, g: SegGraph, scope: Optional[dict]) -> Proposals:
+        return getattr(self, f"{op}_proposals")(g, scope)
+
+    # ----------------------------------------------------------------- children
+    def make_child(self, g: SegGraph, props: Proposals, rng: np.random.Generator) -> Optional[SegGraph]:
+        p = self.params
+        if props.op == "merge":
+            used: set[int] = set()
+
+            def ok_pair(k: int):
+                i, j = props.payloads[k]
+                if i in used or j in used:
+                    return None
+                used.update((i, j))
+                return True
+
+            drawn = draw_valid_perturbations(props.scores, p.threshold, p.perturbations, rng, ok_pair)
+            if not drawn:
+                return None
+            masks = list(g.masks)
+            gone: set[int] = set()
+            for k, _ in drawn:
+                i, j = props.payloads[k]
+                masks[i] = g.masks[i].union(g.masks[j], "merge")
+                gone.add(j)
+            return g.replace(m for idx, m in enumerate(masks) if idx not in gone)
+
+        drawn = draw_valid_perturbations(props.scores, p.threshold, p.perturbations, rng, lambda k: True)
+        if not drawn:
+            return None
+        chosen = {k for k, _ in drawn}
+        if props.op == "split":
+            out: list[Mask] = []
+            for idx, m in enumerate(g.masks):
+                out.extend(props.payloads[idx] if idx in chosen else [m])
+            return g.replace(out)
+        if props.op == "delete":
+            return g.replace(m for idx, m in enumerate(g.masks) if idx not in chosen)
+        if props.op == "add":
+            return g.replace(list(g.masks) + [props.payloads[k] for k in sorted(chosen)])
+        raise ValueError(f"unknown op {props.op}")

@@ -1,0 +1,161 @@
+"""Sample-tree search (paper Algorithm 1, CEM-style), with budgets and a deadline.
+
+K expansion iterations over a snapshot of the current leaves; each leaf gets up
+to B candidate children, one random operation each (drawn uniformly among the
+enabled operations that have a perturbation scoring ≥ threshold); a child is
+kept only if SGS-Net scores it strictly above its parent. The search stops as
+soon as the total number of graph nodes or edges in the tree would exceed the
+budget (that child is not kept), or when the deadline passes (checked before
+every leaf expansion: the result is then flagged partial).
+
+All children of one leaf are encoded and scored in one batched call.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from .graph import SegGraph
+from .ops.graph_ops import OpContext, Proposals
+from .types import RefineParams, TreeStats
+
+
+@dataclass
+class TreeNode:
+    graph: SegGraph
+    score: float
+    parent: Optional[int]
+    op: str
+    depth: int
+    children: list[int] = field(default_factory=list)
+
+
+@dataclass
+class SampleTree:
+    nodes: list[TreeNode]
+    stats: TreeStats
+    partial: bool = False
+
+    def leaves(self) -> list[int]:
+        return [i for i, n in enumerate(self.nodes) if not n.children]
+
+    def best(self) -> int:
+        return int(max(range(len(self.nodes)), key=lambda i: (self.nodes[i].score, -i)))
+
+
+def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[dict]]) -> list[float]:
+    """SGS-Net scores in [0, 1] for graphs (each encoded in its own scope in uncached mode)."""
+    enc = ctx.enc
+    v_rows: list[torch.Tensor] = []
+    e_rows: list[torch.Tensor] = []
+    src: list[int] = []
+    dst: list[int] = []
+    node_graph: list[int] = []
+    for gi, (g, scope) in enumerate(zip(graphs, scopes)):
+        items = enc.graph_items(g)
+        store = enc.ensure(items, scope)
+        base = len(v_rows)
+        v_rows.append(store[enc.bg_key(g)].sgs)  # background node first
+        v_rows.extend(store[m.key].sgs for m in g.masks)
+        node_graph.extend([gi] * (len(g.masks) + 1))
+        for i, j in g.edges:
+            e = store[enc.pair_key(g.masks[i], g.masks[j])].sgs
+            a, b = base + 1 + i, base + 1 + j
+            e_rows += [e, e]
+            src += [a, b]
+            dst += [b, a]
+    dev = enc.device
+    d = enc.cfg.sgs_dim
+    with torch.inference_mode():
+        v = torch.stack(v_rows).to(dev)
+        e = torch.stack(e_rows).to(dev) if e_rows else torch.zeros((0, d), device=dev)
+        ei = torch.tensor([src, dst], dtype=torch.int64, device=dev).reshape(2, -1)
+        ng = torch.tensor(node_graph, dtype=torch.int64, device=dev)
+        s = torch.sigmoid(enc.nets.sgs(v, e, ei, ng, len(graphs))).cpu().numpy()
+    return [float(x) for x in s]
+
+
+def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
+               deadline: Optional[float] = None, clock: Callable[[], float] = time.perf_counter) -> SampleTree:
+    """Run the search. ``deadline`` is an absolute ``clock()`` time (None: no deadline)."""
+    p: RefineParams = ctx.params
+    enc = ctx.enc
+    stats = TreeStats()
+    use_sgs = p.use_sgs
+    root_score = score_graphs(ctx, [root], [enc.new_scope()])[0] if use_sgs else 0.0
+    tree = SampleTree([TreeNode(root, root_score, None, "root", 0)], stats)
+    total_nodes, total_edges = root.num_nodes, root.num_edges
+    ops = [o for o in p.ops if o != "add" or ctx.foreground is not None]
+    stop = total_nodes > p.max_nodes or total_edges > p.max_edges
+    stats.budget_exhausted = stop
+
+    for _k in range(p.iterations):
+        if stop:
+            break
+        for leaf_id in tree.leaves():
+            if deadline is not None and clock() >= deadline:
+                tree.partial = True
+                stop = True
+                break
+            leaf = tree.nodes[leaf_id]
+            g = leaf.graph
+            scope = enc.new_scope()
+            props: dict[str, Proposals] = {}
+            available = list(ops)
+            children: list[tuple[str, SegGraph]] = []
+            seen = {g.keyset}
+            for _b in range(p.branch):
+                child = None
+                while available and child is None:
+                    op = available[int(rng.integers(len(available)))]
+                    if op not in props:
+                        props[op] = ctx.proposals(op, g, scope)
+                    if not props[op].available(p.threshold):
+                        available.remove(op)
+                        continue
+                    child = ctx.make_child(g, props[op], rng)
+                    if child is None:
+                        available.remove(op)
+                if child is None:
+                    break
+                if child.keyset in seen:  # same as the parent or a sibling
+                    stats.failed += 1
+                    continue
+                seen.add(child.keyset)
+                children.append((op, child))
+            if not children:
+                continue
+            stats.expansions += 1
+            if use_sgs:
+                scores = score_graphs(ctx, [c for _, c in children], [enc.new_scope() for _ in children])
+            else:
+                scores = [leaf.score + 1.0] * len(children)  # ablation: keep all, deepest wins
+            for (op, child), s in zip(children, scores):
+                if use_sgs and not s > leaf.score:
+                    stats.rejected += 1
+                    continue
+                if total_nodes + child.num_nodes > p.max_nodes or total_edges + child.num_edges > p.max_edges:
+                    stop = True
+                    stats.budget_exhausted = True
+                    break
+                total_nodes += child.num_nodes
+                total_edges += child.num_edges
+                tree.nodes.append(TreeNode(child, s, leaf_id, op, leaf.depth + 1))
+                leaf.children.append(len(tree.nodes) - 1)
+                stats.accepted += 1
+            if stop:
+                break
+
+    stats.graphs = len(tree.nodes)
+    stats.nodes = total_nodes
+    stats.edges = total_edges
+    stats.leaves = len(tree.leaves())
+    stats.depth = max(n.depth for n in tree.nodes)
+    stats.cache_hits = enc.hits
+    stats.cache_misses = enc.misses
+    return tree

@@ -1,0 +1,62 @@
+"""Contour uncertainty and per-object confidence from the leaves of the sample tree.
+
+Each leaf is one sampled trajectory of perturbations. Per leaf, the object
+contours (1-px boundaries, dilated by a disk of radius 3 px as in the paper's
+code) form a binary map; the per-pixel mean over leaves is the *contour mean*
+and the (population) standard deviation the *contour uncertainty*: contours
+present in every leaf are certain (std 0), contours only some leaves drew are
+uncertain (paper appendix, Algorithm 2 uses them to pick what to grasp).
+With ``weights`` (e.g. SGS-Net leaf scores) both are weighted, and the std is
+the square root of the weighted variance (the reference returns a variance).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+from skimage.segmentation import find_boundaries
+
+from .graph import Mask, SegGraph
+
+DILATION_RADIUS = 3
+
+
+def contour_map(labels: np.ndarray, radius: int = DILATION_RADIUS) -> np.ndarray:
+    """bool H×W: inner boundaries of every object, dilated by a disk of ``radius`` px."""
+    b = find_boundaries(labels, connectivity=1, mode="inner", background=0) & (labels > 0)
+    if radius > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        b = cv2.dilate(b.view(np.uint8), k).astype(bool)
+    return b
+
+
+def contour_statistics(graphs: Sequence[SegGraph], weights: Optional[Sequence[float]] = None,
+                       radius: int = DILATION_RADIUS) -> tuple[np.ndarray, np.ndarray]:
+    """(contour mean, contour std), float32 H×W in [0, 1], over the given leaf graphs."""
+    if not graphs:
+        raise ValueError("need at least one graph")
+    w = np.ones(len(graphs)) if weights is None else np.clip(np.asarray(weights, dtype=np.float64), 0, None)
+    if w.sum() <= 0:
+        w = np.ones(len(graphs))
+    w = w / w.sum()
+    mean = np.zeros(graphs[0].hw, dtype=np.float64)
+    sq = np.zeros_like(mean)
+    for g, wi in zip(graphs, w):
+        c = contour_map(g.labels, radius).astype(np.float64)
+        mean += wi * c
+        sq += wi * c  # c² = c for a binary map
+    var = np.clip(sq - mean * mean, 0.0, None)
+    return mean.astype(np.float32), np.sqrt(var).astype(np.float32)
+
+
+def object_confidence(mask: Mask, leaves: Sequence[SegGraph], iou: float = 0.9) -> float:
+    """Fraction of leaves containing a mask with IoU ≥ ``iou`` with ``mask``."""
+    if not leaves:
+        return 1.0
+    hits = 0
+    for g in leaves:
+        if mask.key in g.keyset or any(mask.iou(m) >= iou for m in g.masks):
+            hits += 1
+    return hits / len(leaves)
