@@ -45,6 +45,60 @@ class Item:
     need_split: bool
 
 
+def level_of(mask: Mask) -> int:
+    y0, x0, y1, x1 = mask.box
+    return int(pick_level(torch.tensor([[x1 - x0, y1 - y0]]))[0])
+
+
+def mask_item(m: Mask, key: object, size: int, padding: float, need_split: bool) -> Item:
+    box = m.crop_box(padding)
+    return Item(key, box, crop_mask(m, box, size), level_of(m), need_split)
+
+
+def bg_item(g: SegGraph, key: object, size: int) -> Item:
+    """The background node: the whole frame, mask = pixels no object covers (coarsest level)."""
+    h, w = g.hw
+    box = (0.0, 0.0, float(w), float(h))
+    bg = (g.labels == 0)[..., None].astype(np.float32)
+    return Item(key, box, crop_image(bg, box, size)[..., 0], 3, False)
+
+
+def xyz_crop(xyz: np.ndarray, box: tuple[float, float, float, float], mask: np.ndarray, size: int) -> np.ndarray:
+    """[3, s, s] nearest XYZ crop, centred on the median valid point under ``mask`` (invalid → 0).
+
+    Centring makes the XYZ stream see shape, not where the camera happened to stand.
+    """
+    crop = crop_image(xyz, box, size)  # [s, s, 3]
+    ok = crop[..., 2] > 0
+    sel = ok & (mask > 0.5)
+    if sel.any():
+        centre = np.median(crop[sel], axis=0)
+    elif ok.any():
+        centre = np.median(crop[ok], axis=0)
+    else:
+        centre = np.zeros(3, np.float32)
+    return np.where(ok[..., None], crop - centre, 0.0).astype(np.float32).transpose(2, 0, 1)
+
+
+def crop_tensors(features: list[torch.Tensor], xyz: np.ndarray, items: Sequence[Item], hw: tuple[int, int],
+                 size: int, offsets, pad_to: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Network inputs for items: RGB-feature crops [N,C,s,s] (one batched ROI sampling per level,
+    differentiable w.r.t. ``features``), XYZ crops [N,3,s,s] and mask crops [N,1,s,s];
+    zero-padded to ``pad_to`` rows if given."""
+    dev = features[0].device
+    boxes = torch.tensor([it.box for it in items], dtype=torch.float32, device=dev)
+    levels = torch.tensor([it.level for it in items], dtype=torch.int64, device=dev)
+    feat = roi_crop_multilevel(features, boxes, levels, hw, size, offsets=offsets)
+    xyz_t = torch.from_numpy(np.stack([xyz_crop(xyz, it.box, it.mask, size) for it in items])).to(dev)
+    msk = torch.from_numpy(np.stack([it.mask for it in items]))[:, None].to(dev)
+    pad = (pad_to or 0) - len(items)
+    if pad > 0:
+        feat = torch.cat([feat, feat.new_zeros((pad,) + feat.shape[1:])])
+        xyz_t = torch.cat([xyz_t, xyz_t.new_zeros((pad,) + xyz_t.shape[1:])])
+        msk = torch.cat([msk, msk.new_zeros((pad,) + msk.shape[1:])])
+    return feat, xyz_t, msk
+
+
 class FrameEncoder:
     def __init__(self, nets: RiceNets, rgb: np.ndarray, xyz: np.ndarray, *, device: torch.device,
                  cache: bool = True, chunk: int = 16):
@@ -67,6 +121,7 @@ class FrameEncoder:
             x = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).to(device=device, dtype=torch.float32)
             self.features = nets.frame_features(x[None])
         self.backbone_time = time.perf_counter() - t
+        self.offsets = nets.backbone.level_offsets(self.hw)
 
     # ------------------------------------------------------------------ keys and items
     @staticmethod
@@ -77,61 +132,27 @@ class FrameEncoder:
     def bg_key(g: SegGraph) -> tuple:
         return ("bg", g.foreground_key)
 
-    def _level(self, mask: Mask) -> int:
-        y0, x0, y1, x1 = mask.box
-        return int(pick_level(torch.tensor([[x1 - x0, y1 - y0]]))[0])
-
     def mask_item(self, m: Mask, need_split: bool) -> Item:
-        box = m.crop_box(self.cfg.padding)
-        return Item(m.key, box, crop_mask(m, box, self.cfg.crop), self._level(m), need_split)
+        return mask_item(m, m.key, self.cfg.crop, self.cfg.padding, need_split)
 
     def pair_item(self, a: Mask, b: Mask, need_split: bool) -> Item:
-        u = a.union(b)
-        box = u.crop_box(self.cfg.padding)
-        return Item(self.pair_key(a, b), box, crop_mask(u, box, self.cfg.crop), self._level(u), need_split)
+        return mask_item(a.union(b), self.pair_key(a, b), self.cfg.crop, self.cfg.padding, need_split)
 
     def bg_item(self, g: SegGraph) -> Item:
-        h, w = self.hw
-        box = (0.0, 0.0, float(w), float(h))
-        bg = (g.labels == 0)[..., None].astype(np.float32)
-        return Item(self.bg_key(g), box, crop_image(bg, box, self.cfg.crop)[..., 0], 3, False)
+        return bg_item(g, self.bg_key(g), self.cfg.crop)
 
     # ------------------------------------------------------------------ encoding
-    def _xyz_crop(self, item: Item) -> np.ndarray:
-        """[3, s, s] XYZ crop centred on the median valid point under the mask (invalid → 0)."""
-        xyz = crop_image(self.xyz, item.box, self.cfg.crop)  # [s, s, 3]
-        ok = (xyz[..., 2] > 0)
-        sel = ok & (item.mask > 0.5)
-        if sel.any():
-            centre = np.median(xyz[sel], axis=0)
-        elif ok.any():
-            centre = np.median(xyz[ok], axis=0)
-        else:
-            centre = np.zeros(3, np.float32)
-        out = np.where(ok[..., None], xyz - centre, 0.0).astype(np.float32)
-        return out.transpose(2, 0, 1)
-
     def _run(self, items: Sequence[Item]) -> list[Entry]:
         """Encode items through the networks in fixed-size, zero-padded chunks."""
         out: list[Entry] = []
-        s = self.cfg.crop
         t = time.perf_counter()
         with torch.inference_mode():
             for start in range(0, len(items), self.chunk):
                 part = list(items[start:start + self.chunk])
-                n = len(part)
-                boxes = torch.tensor([it.box for it in part], dtype=torch.float32)
-                levels = torch.tensor([it.level for it in part], dtype=torch.int64)
-                feat = roi_crop_multilevel(self.features, boxes.to(self.device), levels.to(self.device), self.hw, s)
-                xyz = torch.from_numpy(np.stack([self._xyz_crop(it) for it in part]))
-                msk = torch.from_numpy(np.stack([it.mask for it in part]))[:, None]
-                pad = self.chunk - n
-                if pad:
-                    feat = torch.cat([feat, feat.new_zeros((pad,) + feat.shape[1:])])
-                    xyz = torch.cat([xyz, xyz.new_zeros((pad,) + xyz.shape[1:])])
-                    msk = torch.cat([msk, msk.new_zeros((pad,) + msk.shape[1:])])
+                feat, xyz, msk = crop_tensors(self.features, self.xyz, part, self.hw, self.cfg.crop,
+                                              self.offsets, pad_to=self.chunk)
                 need_split = any(it.need_split for it in part)
-                res = self.nets.encode(feat, xyz.to(self.device), msk.to(self.device), need_split=need_split)
+                res = self.nets.encode(feat, xyz, msk, need_split=need_split)
                 prob = torch.sigmoid(res["split"][:, 0]).cpu().numpy() if need_split else None
                 dele = res["delete"].cpu()
                 sgs = res["sgs"].cpu()

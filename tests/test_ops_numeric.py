@@ -13,7 +13,7 @@ from rice_engine.ops.add import add_candidates
 from rice_engine.ops.merge import (mask_boundary, merge_score, neighbour_pairs, shared_boundary,
                                    touching_pairs)
 from rice_engine.ops.select import draw_perturbations, draw_valid_perturbations
-from rice_engine.ops.split import cut_mask, sample_split, upsample_split
+from rice_engine.ops.split import cut_mask, end_point_weights, sample_split, upsample_split
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -63,15 +63,47 @@ def test_sample_split_recovers_two_touching_rectangles(pair):
         assert boundary[tuple(prop.path[0])] and boundary[tuple(prop.path[-1])]
 
 
-def test_sample_split_score_is_mean_probability_on_path():
+def test_sample_split_score_is_mean_probability_on_path_without_end_points():
     a, b = RECT_PAIRS[0]
     mask = a | b
-    prob = 0.5 * shared_boundary(a, b).astype(np.float32)
+    # boundary at 0.5 in the interior, 0 on the contour (where the end points lie)
+    prob = 0.5 * (shared_boundary(a, b) & ~mask_boundary(mask)).astype(np.float32)
     prop = sample_split(mask, prob, np.random.default_rng(3), boundary_threshold=0.3)
     assert prop is not None
     inner = prop.path[1:-1]
     assert prop.score == pytest.approx(float(prob[inner[:, 0], inner[:, 1]].mean()))
+    assert prop.score > float(prob[prop.path[:, 0], prop.path[:, 1]].mean())
     assert 0.35 < prop.score <= 0.5
+
+
+def test_end_point_is_far_from_start_along_the_contour():
+    w = end_point_weights(100, 10)
+    assert w[10] == 0.0 and w[8:13].max() < 0.01 and w[60] > 0.99
+    assert np.all(np.diff(w[10:61]) >= 0) and np.all(np.diff(w[60:]) <= 0)
+    np.testing.assert_allclose(w[:10][::-1], w[11:21])  # symmetric around the start, wraps around
+    a, b = RECT_PAIRS[0]
+    mask = a | b
+    prob = shared_boundary(a, b).astype(np.float32)
+    # a single try must already pick the end at the other end of the seam
+    for seed in range(10):
+        prop = sample_split(mask, prob, np.random.default_rng(seed), tries=1)
+        assert prop is not None and prop.num_pieces == 2, seed
+
+
+def test_path_follows_a_faint_ridge_not_the_contour():
+    # tall seam next to a narrow piece: the way around the narrow piece is short; p on the
+    # seam is below ν except at its two ends, so only the cost map keeps the path inside
+    a, b = rect((64, 64), 6, 58, 10, 40), rect((64, 64), 6, 58, 40, 47)
+    mask = a | b
+    seam = shared_boundary(a, b)
+    prob = np.where(seam, 0.1, 0.0).astype(np.float32)
+    ends = seam & ((np.arange(64)[:, None] < 11) | (np.arange(64)[:, None] > 52))
+    prob[ends] = 1.0
+    prop = sample_split(mask, prob, np.random.default_rng(0))
+    assert prop is not None and prop.num_pieces == 2
+    assert min(match_ious(prop.labels, [a, b])) > 0.8
+    band = mask_boundary(mask)
+    assert band[prop.path[:, 0], prop.path[:, 1]].mean() < 0.3
 
 
 def test_sample_split_is_reproducible():
@@ -120,6 +152,10 @@ def test_cut_mask_drops_small_pieces_and_assigns_path():
     assert (labels[mask] > 0).all()
     assert set(np.unique(labels[path[:, 0], path[:, 1]])) <= {1, 2}
     assert len(np.unique(labels[path[:, 0], path[:, 1]])) == 1  # the whole straight path goes to one side
+    # a path with a step: per pixel, its neighbours favour different sides; it still goes to one piece
+    step = np.array([(r, 9) for r in range(2, 10)] + [(r, 10) for r in range(10, 18)])
+    labels = cut_mask(mask, step, min_piece=5)
+    assert labels is not None and len(np.unique(labels[step[:, 0], step[:, 1]])) == 1
     # a path that cuts off a 3-px corner: only one piece survives
     corner = np.array([(2, 4), (3, 3), (4, 2)])
     assert cut_mask(mask, corner, min_piece=5) is None
@@ -300,6 +336,20 @@ def test_pairs_match_brute_force_on_overlapping_mask_lists(seed):
         # overlapping masks are at distance 0
         assert set(touching_pairs(masks, d)) == truth
         assert set(neighbour_pairs(masks, d)) == truth
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_pairs_of_single_pixels_at_every_offset(d):
+    for dy in range(-d - 1, d + 2):
+        for dx in range(-d - 1, d + 2):
+            if dy == dx == 0:
+                continue
+            lab = np.zeros((12, 12), np.uint16)
+            lab[5, 5], lab[5 + dy, 5 + dx] = 7, 3
+            want = [(3, 7)] if max(abs(dy), abs(dx)) <= d else []
+            assert touching_pairs(lab, d) == want, (dy, dx)
+            assert neighbour_pairs(lab, d) == want, (dy, dx)
+            assert touching_pairs([lab == 7, lab == 3], d) == ([(0, 1)] if want else []), (dy, dx)
 
 
 # ---------------------------------------------------------------- add

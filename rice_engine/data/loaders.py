@@ -40,6 +40,7 @@ its depth is the cloud's z and its intrinsics are fitted to the cloud
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,10 +87,10 @@ class SampleRef:
     depth: Optional[Path] = None
     labels: Optional[Path] = None
     pcd: Optional[Path] = None
-    meta: Optional[Path] = None  # YCB-Video -meta.mat
+    meta_mat: Optional[Path] = None  # YCB-Video -meta.mat
     background_ids: tuple[int, ...] = (0,)
     intrinsics: Optional[Intrinsics] = None
-    fixed_intrinsics: bool = False  # given by the caller: wins over a YCB-Video meta file
+    fixed_intrinsics: bool = False  # given by the caller: wins over meta files and fitted ones
     depth_scale: float = MM
     xyz_source: str = "depth"
 
@@ -101,8 +102,8 @@ class SampleRef:
                           {"format": "frames", "folder": str(self.rgb.parent)})
         rgb = io.read_rgb(self.rgb)
         intr, scale = self.intrinsics, self.depth_scale
-        if self.format == "ycbv" and self.meta is not None:
-            intr_m, scale_m = _read_ycbv_meta(self.meta)
+        if self.format == "ycbv" and self.meta_mat is not None:
+            intr_m, scale_m = _read_ycbv_meta(self.meta_mat)
             intr = intr if self.fixed_intrinsics else (intr_m or intr)
             scale = scale_m or scale
         if self.xyz_source == "pcd":
@@ -112,7 +113,8 @@ class SampleRef:
             if xyz.shape[:2] != rgb.shape[:2]:
                 raise InputError("pcd", f"{self.pcd}: organized cloud {xyz.shape[1]}×{xyz.shape[0]} "
                                         f"does not match the image {rgb.shape[1]}×{rgb.shape[0]}")
-            intr = intrinsics_from_xyz(xyz) or intr
+            if not self.fixed_intrinsics:
+                intr = intrinsics_from_xyz(xyz) or intr
             frame = Frame(rgb=rgb, depth=xyz[..., 2].copy(), xyz=xyz, intrinsics=intr)
         else:
             if self.depth is None:
@@ -335,14 +337,15 @@ def _list_ycbv(root: Path, intrinsics: Optional[Intrinsics]) -> list[SampleRef]:
         rel = _rel(color.parent, root)
         refs.append(SampleRef(name=f"{rel}/{base}" if rel else base, format="ycbv", rgb=color, depth=depth,
                               labels=label if label.is_file() else None,
-                              meta=meta if meta.is_file() else None,
+                              meta_mat=meta if meta.is_file() else None,
                               intrinsics=intr, fixed_intrinsics=intrinsics is not None,
                               depth_scale=YCBV_DEPTH_SCALE))
     return refs
 
 
 def _scene_refs(scene: Path, root: Path, fmt: str, rgb_dir: str, depth_dir: str, label_dir: str,
-                intrinsics: Intrinsics, background_ids: tuple[int, ...], xyz_source: str) -> list[SampleRef]:
+                intrinsics: Intrinsics, fixed: bool, background_ids: tuple[int, ...],
+                xyz_source: str) -> list[SampleRef]:
     rgbs = _stem_map(scene / rgb_dir, ".png")
     depths = _stem_map(scene / depth_dir, ".png")
     labels = _stem_map(scene / label_dir, ".png")
@@ -356,7 +359,8 @@ def _scene_refs(scene: Path, root: Path, fmt: str, rgb_dir: str, depth_dir: str,
             continue
         refs.append(SampleRef(name=f"{rel}/{stem}" if rel else stem, format=fmt, rgb=rgbs[stem],
                               depth=depths.get(stem), labels=labels.get(stem), pcd=pcds.get(stem),
-                              background_ids=background_ids, intrinsics=intrinsics, depth_scale=MM,
+                              background_ids=background_ids, intrinsics=intrinsics, fixed_intrinsics=fixed,
+                              depth_scale=MM,
                               xyz_source=xyz_source))
     return refs
 
@@ -380,7 +384,7 @@ def _list_ocid(root: Path, intrinsics: Optional[Intrinsics], xyz_source: str) ->
         if not ((scene / "depth").is_dir() or (scene / "pcd").is_dir()):
             continue
         refs += _scene_refs(scene, root, "ocid", "rgb", "depth", "label", intrinsics or XTION_INTRINSICS,
-                            _ocid_background(scene), xyz_source)
+                            intrinsics is not None, _ocid_background(scene), xyz_source)
     return refs
 
 
@@ -388,7 +392,7 @@ def _list_osd(root: Path, intrinsics: Optional[Intrinsics], xyz_source: str) -> 
     refs: list[SampleRef] = []
     for scene in _scene_dirs(root, "image_color"):
         refs += _scene_refs(scene, root, "osd", "image_color", "disparity", "annotation",
-                            intrinsics or KINECT_V1_INTRINSICS, (0,), xyz_source)
+                            intrinsics or KINECT_V1_INTRINSICS, intrinsics is not None, (0,), xyz_source)
     return refs
 
 
@@ -402,23 +406,35 @@ def _list_frames(root: Path) -> list[SampleRef]:
 
 
 # --------------------------------------------------------------------------- entry points
+def _format_of_dir(folder: Path, dirs: list[str], files: list[str]) -> Optional[str]:
+    names = set(files)
+    if frame_format.META in names and ("rgb.png" in names or "rgb.jpg" in names):
+        return "frames"
+    for f in files:
+        if f.endswith("-color.png") and f[: -len("-color.png")] + "-depth.png" in names:
+            return "ycbv"
+    subdirs = set(dirs)
+    if "image_color" in subdirs and subdirs & {"disparity", "pcd"}:
+        return "osd"
+    if "rgb" in subdirs and subdirs & {"depth", "pcd"}:
+        return "ocid"
+    return None
+
+
 def detect_format(root: PathLike) -> str:
-    """The dataset format of ``root`` ("frames", "ycbv", "ocid" or "osd"); InputError if none."""
+    """The dataset format of ``root`` ("frames", "ycbv", "ocid" or "osd"); InputError if none.
+
+    Walks the tree top-down (sorted) and answers with the first folder that
+    looks like one of the formats, so a large dataset is not listed in full.
+    """
     root = Path(root)
     if not root.is_dir():
         raise InputError("root", f"no such directory: {root}")
-    if frame_format.is_frame_dir(root) or any(frame_format.is_frame_dir(p.parent)
-                                              for p in root.rglob(frame_format.META)):
-        return "frames"
-    for color in root.rglob("*-color.png"):
-        if color.with_name(color.name[: -len("-color.png")] + "-depth.png").is_file():
-            return "ycbv"
-    for d in [root] + [p.parent for p in root.rglob("image_color")]:
-        if (d / "image_color").is_dir() and ((d / "disparity").is_dir() or (d / "pcd").is_dir()):
-            return "osd"
-    for d in [root] + [p.parent for p in root.rglob("rgb")]:
-        if (d / "rgb").is_dir() and ((d / "depth").is_dir() or (d / "pcd").is_dir()):
-            return "ocid"
+    for folder, dirs, files in os.walk(root):
+        dirs.sort()
+        fmt = _format_of_dir(Path(folder), dirs, files)
+        if fmt is not None:
+            return fmt
     raise InputError("root", f"{root} holds no dataset this loader knows ({', '.join(FORMATS)})")
 
 

@@ -94,7 +94,7 @@ class OpContext:
             else:
                 e = store[it.key]
                 prop = sample_split(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key))
-                pieces = upsample_pieces(prop.labels, it.box, m, self.params.min_size) if prop is not None else None
+                pieces = upsample_pieces(prop.cut_labels, it.box, m, self.params.min_size) if prop is not None else None
                 cached = (prop.score, pieces) if pieces else None
                 if enc.cache_enabled:
                     self.split_cache[m.key] = cached

@@ -26,6 +26,9 @@ Choices where the paper is silent (reference constants from ``anchors/rice-refer
   a path of ≤ 2 pixels uses all its pixels. Path pixels outside the mask count with their p.
 * Best of ``tries`` valid attempts by score; an attempt is valid when the cut leaves ≥ 2 pieces
   of more than ``min_piece`` pixels.
+* A mask of several components: end points come from the largest contour only, but the pieces
+  are the 4-connected components of the *whole* mask minus the path, so the other components
+  become pieces of their own (if > ``min_piece`` px). The score still judges only the path.
 """
 
 from __future__ import annotations
@@ -41,7 +44,6 @@ from skimage.graph import MCP_Geometric
 _COST_FLOOR = 1e-3
 _SIGMOID_RANGE = 6.0  # end-point weight runs over sigmoid(-6) .. sigmoid(6) (reference constant)
 _CROSS = ndimage.generate_binary_structure(2, 1)
-_SQUARE = np.ones((3, 3), dtype=bool)
 
 
 @dataclass(frozen=True)

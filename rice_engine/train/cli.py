@@ -1,0 +1,43 @@
+"""``rice train DATA... --out DIR``: train SplitNet + DeleteNet, then SGS-Net (resumable)."""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the networks on frames in our format (resumable)",
+                       description="Stage 1: SplitNet + DeleteNet (shared streams, modality tuning); "
+                                   "stage 2: SGS-Net (streams frozen). Re-running the same command resumes.")
+    p.add_argument("data", nargs="+", help="folders holding frame folders (rgb.png, depth.png, labels.png, meta.json)")
+    p.add_argument("--out", required=True, help="run folder: checkpoints, log.jsonl, loss.png, rice.pt")
+    p.add_argument("--steps1", type=int, default=2000, help="stage-1 iterations (default 2000)")
+    p.add_argument("--steps2", type=int, default=1500, help="stage-2 iterations (default 1500)")
+    p.add_argument("--stages", default="1,2", help="which stages to run, e.g. 2 (default 1,2)")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (paper: 1e-4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="auto (CUDA if present), cpu, cuda:0, ...")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--init", default=None, help="start from these weights")
+    p.add_argument("--no-depth-noise", action="store_true", help="train without the TOD-style depth noise")
+    p.add_argument("--no-modality-tuning", action="store_true", help="keep the backbone's first layers frozen")
+    p.add_argument("--ship", default=None, help="copy the final weights here (e.g. rice_engine/weights/rice_v1.pt)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from .trainer import TrainConfig, Trainer
+
+    cfg = TrainConfig(data=args.data, out=args.out, steps1=args.steps1, steps2=args.steps2, lr=args.lr,
+                      seed=args.seed, device=args.device, threads=args.threads, init=args.init,
+                      depth_noise=not args.no_depth_noise, modality_tuning=not args.no_modality_tuning)
+    stages = tuple(int(s) for s in args.stages.split(",") if s.strip())
+    final = Trainer(cfg).run(stages)
+    print(f"weights: {final}")
+    if args.ship:
+        Path(args.ship).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(final, args.ship)
+        print(f"shipped: {args.ship}")
+    return 0

@@ -1,0 +1,406 @@
+"""The two training stages of RICE (paper section 3.5, appendix "Implementation Details").
+
+Stage 1 trains SplitNet and DeleteNet jointly on shared Node Encoder streams,
+with modality tuning of the backbone's first layers (class-balanced BCE on
+boundary maps; BCE on delete labels). Stage 2 freezes the streams, adapter and
+backbone and trains SGS-Net's heads and graph layers to regress
+0.8·F + 0.2·F@.75 of randomly perturbed candidate graphs (BCE).
+
+Both stages are resumable (``<out>/stage{1,2}.ckpt`` every ``ckpt_every``
+steps), log JSON lines to ``<out>/log.jsonl`` and draw ``<out>/loss.png``.
+The final weights (fp16, small) go to ``<out>/rice.pt``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from ..data.frame_format import list_frames, read_frame
+from ..encoding import Item, bg_item, crop_tensors, mask_item
+from ..graph import Mask, SegGraph
+from ..nets.config import NetConfig
+from ..nets.model import RiceNets, load_checkpoint, save_checkpoint
+from ..nets.node_encoder import pooled
+from ..refiner import resolve_device
+from .examples import (SPLIT_PROFILES, candidate_graphs, crop_labels, majority_label, masks_of, random_blob,
+                       split_target)
+from .plot import plot_curves
+
+
+@dataclass
+class TrainConfig:
+    data: list[str]
+    out: str
+    steps1: int = 2000
+    steps2: int = 1500
+    lr: float = 1e-4  # paper: Adam, 1e-4
+    seed: int = 0
+    device: str = "auto"
+    threads: Optional[int] = None
+    ckpt_every: int = 100
+    log_every: int = 10
+    max_split_masks: int = 16
+    max_delete_masks: int = 16
+    max_graphs: int = 24
+    min_size: int = 250
+    depth_noise: bool = True
+    modality_tuning: bool = True
+    init: Optional[str] = None  # start from these weights (e.g. to retrain only stage 2)
+    net: dict[str, Any] = field(default_factory=dict)
+
+
+class FrameSource:
+    """Random training frames (our frame format) with depth noise applied at load time."""
+
+    def __init__(self, roots: list[str], rng: np.random.Generator, depth_noise: bool = True):
+        self.roots = roots
+        self.rng = rng
+        self.depth_noise = depth_noise
+        self.refresh()
+
+    def refresh(self) -> None:
+        frames: list[Path] = []
+        for r in self.roots:
+            frames += list_frames(r)
+        if not frames:
+            raise FileNotFoundError(f"no frames (folders with meta.json) under {self.roots}")
+        self.frames = frames
+
+    def sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb uint8 H×W×3, xyz float32 H×W×3, gt uint16 H×W)."""
+        from ..geometry import depth_to_xyz
+
+        for _ in range(20):
+            folder = self.frames[int(self.rng.integers(len(self.frames)))]
+            frame, labels, _ = read_frame(folder)
+            if labels is None or labels.max() == 0:
+                continue
+            depth = frame.depth
+            if self.depth_noise:
+                depth = _noisy_depth(depth, frame.intrinsics, self.rng)
+            return frame.rgb, depth_to_xyz(depth, frame.intrinsics), labels
+        raise RuntimeError("no labelled frames found after 20 tries")
+
+
+def _noisy_depth(depth: np.ndarray, intrinsics, rng: np.random.Generator) -> np.ndarray:
+    from ..data import noise
+
+    return noise.augment_depth(depth, rng)
+
+
+# ------------------------------------------------------------------------------- stage 1 examples
+def split_masks(gt: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> list[Mask]:
+    """Under-segmented and clean masks: merged touching GT pairs, simulated initial masks."""
+    from ..data.perturb import simulate_initial
+    from ..ops.merge import touching_pairs
+
+    gt_masks = masks_of(gt, 50)
+    out: list[Mask] = []
+    pairs = touching_pairs(gt, 2)
+    ids = {int(i): m for i, m in zip(np.unique(gt[gt > 0]), masks_of(gt, 1))}
+    for k in rng.permutation(len(pairs))[:6]:
+        a, b = pairs[k]
+        if a in ids and b in ids:
+            out.append(ids[a].union(ids[b]))
+    profile = SPLIT_PROFILES[int(rng.integers(len(SPLIT_PROFILES)))]
+    init = simulate_initial(gt, profile, rng=rng)
+    pos, neg = [], []
+    for m in masks_of(init, 100):
+        lab, frac = majority_label(m, gt)
+        (pos if frac < 0.95 else neg).append(m)
+    out += pos
+    rng.shuffle(neg)
+    rng.shuffle(gt_masks)
+    out += neg[:4] + gt_masks[:4]
+    order = rng.permutation(len(out))[: cfg.max_split_masks]
+    return [out[i] for i in order]
+
+
+def delete_masks(gt: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> tuple[list[Mask], list[float], SegGraph]:
+    """Objects (label 0) and false positives (label 1: mostly background), and the graph they form."""
+    from ..data.perturb import simulate_initial
+
+    objs = masks_of(gt, 50)
+    rng.shuffle(objs)
+    objs = objs[: cfg.max_delete_masks // 2]
+    fps: list[Mask] = []
+    free = gt == 0
+    for _ in range(int(rng.integers(2, 6))):
+        b = random_blob(gt.shape, rng, free)
+        if b is not None:
+            fps.append(b)
+            free = free & ~b.full(gt.shape)
+    init = simulate_initial(gt, "maskrcnn", rng=rng)
+    for m in masks_of(init, 100):
+        lab, frac = majority_label(m, gt)
+        if lab == 0 and frac > 0.5 and len(fps) < cfg.max_delete_masks // 2:
+            fps.append(m)
+    masks = objs + fps
+    labels = [0.0] * len(objs) + [1.0] * len(fps)
+    # the graph whose background node DeleteNet compares against: objects + blobs, disjoint
+    canvas = np.zeros(gt.shape, np.uint16)
+    for i, m in enumerate(masks, start=1):
+        m.paint(canvas, i)
+    return masks, labels, SegGraph.from_labels(canvas, 1)
+
+
+def balanced_bce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """BCE with per-pixel weights inversely proportional to the count of the pixel's class."""
+    v = valid > 0.5
+    pos = (target > 0.5) & v
+    neg = (target <= 0.5) & v
+    npos, nneg = pos.sum().clamp(min=1), neg.sum().clamp(min=1)
+    w = torch.zeros_like(target)
+    w[pos] = 0.5 / npos
+    w[neg] = 0.5 / nneg
+    return F.binary_cross_entropy_with_logits(logits, target, weight=w, reduction="sum")
+
+
+# ------------------------------------------------------------------------------- trainer
+class Trainer:
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.out = Path(cfg.out).expanduser()
+        self.out.mkdir(parents=True, exist_ok=True)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.device = resolve_device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        if cfg.init:
+            self.nets, _ = load_checkpoint(cfg.init)
+        else:
+            self.nets = RiceNets(NetConfig.from_dict(cfg.net))
+        self.nets.to(self.device)
+        self.ncfg = self.nets.cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        self.source = FrameSource(cfg.data, self.rng, cfg.depth_noise)
+        self.log_path = self.out / "log.jsonl"
+
+    # -- bookkeeping -------------------------------------------------------------------
+    def _log(self, row: dict[str, Any]) -> None:
+        with self.log_path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    def _save_state(self, stage: int, step: int, opt: torch.optim.Optimizer) -> None:
+        path = self.out / f"stage{stage}.ckpt"
+        tmp = path.with_suffix(".tmp")
+        torch.save({"step": step, "nets": self.nets.state_dict(), "opt": opt.state_dict(),
+                    "rng": self.rng.bit_generator.state, "config": self.ncfg.to_dict()}, tmp)
+        tmp.replace(path)
+
+    def _load_state(self, stage: int, opt: torch.optim.Optimizer) -> int:
+        path = self.out / f"stage{stage}.ckpt"
+        if not path.is_file():
+            return 0
+        st = torch.load(path, map_location=self.device, weights_only=False)
+        self.nets.load_state_dict(st["nets"], strict=True)
+        opt.load_state_dict(st["opt"])
+        self.rng.bit_generator.state = st["rng"]
+        return int(st["step"])
+
+    def _tensors(self, rgb: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float()[None].to(self.device)
+
+    def _padding(self) -> float:
+        return float(self.rng.uniform(0.15, 0.35))  # jitter around the inference padding 0.25
+
+    # -- stage 1 -----------------------------------------------------------------------
+    def stage1_params(self) -> list[torch.nn.Parameter]:
+        n = self.nets
+        mods = [n.adapter, n.streams, n.split, n.delete_head, n.delete]
+        ps = [p for m in mods for p in m.parameters()]
+        if self.cfg.modality_tuning:
+            ps += list(n.backbone.tuned.parameters())
+        return ps
+
+    def stage1_step(self) -> dict[str, float]:
+        cfg, n, s = self.cfg, self.nets, self.ncfg.crop
+        rgb, xyz, gt = self.source.sample()
+        hw = gt.shape
+        n.train()
+        n.backbone.modality_tuning = cfg.modality_tuning
+        feats = n.frame_features(self._tensors(rgb))
+        sm = split_masks(gt, self.rng, cfg)
+        dm, dl, dg = delete_masks(gt, self.rng, cfg)
+        items: list[Item] = [mask_item(m, None, s, self._padding(), True) for m in sm]
+        items += [mask_item(m, None, s, self._padding(), False) for m in dm]
+        items.append(bg_item(dg, None, s))
+        offsets = n.backbone.level_offsets(hw)
+        feat, xyz_t, msk = crop_tensors(feats, xyz, items, hw, s, offsets)
+        streams = n.streams(feat, xyz_t, msk)
+        losses = {}
+        ns = len(sm)
+        total = torch.zeros((), device=self.device)
+        if ns:
+            logits = n.split([[t[:ns] for t in st] for st in streams])[:, 0]
+            tgt = torch.from_numpy(np.stack([split_target(it.mask, crop_labels(gt, it.box, s)) for it in items[:ns]]))
+            valid = msk[:ns, 0]
+            valid = F.max_pool2d(valid[:, None], 3, 1, 1)[:, 0]  # the mask and a 1-px rim
+            l_split = balanced_bce(logits, tgt.to(self.device), valid)
+            total = total + l_split
+            losses["split"] = float(l_split)
+            with torch.no_grad():
+                p = torch.sigmoid(logits) * msk[:ns, 0]
+                t = tgt.to(self.device) > 0.5
+                losses["split_recall"] = float(((p > 0.5) & t).sum() / t.sum().clamp(min=1))
+                losses["split_precision"] = float(((p > 0.5) & t).sum() / (p > 0.5).sum().clamp(min=1))
+        emb = n.delete_head(pooled([[t[ns:] for t in st] for st in streams]))
+        if len(dm):
+            dlog = n.delete(emb[:-1], emb[-1:])
+            dt = torch.tensor(dl, device=self.device)
+            l_del = F.binary_cross_entropy_with_logits(dlog, dt)
+            total = total + l_del
+            losses["delete"] = float(l_del)
+            losses["delete_acc"] = float(((dlog > 0) == (dt > 0.5)).float().mean())
+        self.opt.zero_grad(set_to_none=True)
+        total.backward()
+        self.opt.step()
+        losses["loss"] = float(total)
+        return losses
+
+    # -- stage 2 -----------------------------------------------------------------------
+    def stage2_params(self) -> list[torch.nn.Parameter]:
+        return list(self.nets.sgs.parameters())
+
+    def stage2_step(self) -> dict[str, float]:
+        from ..data.perturb import simulate_initial
+
+        cfg, n, s = self.cfg, self.nets, self.ncfg.crop
+        rgb, xyz, gt = self.source.sample()
+        hw = gt.shape
+        profiles = SPLIT_PROFILES + ("clean",)
+        init = simulate_initial(gt, profiles[int(self.rng.integers(len(profiles)))], rng=self.rng)
+        root = SegGraph.from_labels(init, cfg.min_size, self.ncfg.edge_distance)
+        if not root.masks:
+            root = SegGraph.from_labels(gt, 50, self.ncfg.edge_distance)
+        graphs, targets = candidate_graphs(root, gt, self.rng, max_graphs=cfg.max_graphs, min_size=cfg.min_size)
+        pad = self.ncfg.padding
+        items: dict[object, Item] = {}
+        for g in graphs:
+            for m in g.masks:
+                items.setdefault(m.key, mask_item(m, m.key, s, pad, False))
+            for i, j in g.edges:
+                a, b = g.masks[i], g.masks[j]
+                k = ("pair",) + tuple(sorted((a.key, b.key)))
+                if k not in items:
+                    items[k] = mask_item(a.union(b), k, s, pad, False)
+            items.setdefault(("bg", g.foreground_key), bg_item(g, ("bg", g.foreground_key), s))
+        keys = list(items)
+        n.eval()
+        n.backbone.modality_tuning = cfg.modality_tuning  # frozen, as tuned in stage 1
+        with torch.no_grad():
+            feats = n.frame_features(self._tensors(rgb))
+            offsets = n.backbone.level_offsets(hw)
+            pooled_parts = []
+            for start in range(0, len(keys), 64):
+                part = [items[k] for k in keys[start:start + 64]]
+                feat, xyz_t, msk = crop_tensors(feats, xyz, part, hw, s, offsets)
+                pooled_parts.append(pooled(n.streams(feat, xyz_t, msk)))
+            pf = [torch.cat([p[i] for p in pooled_parts]) for i in range(3)]
+        n.sgs.train()
+        emb = n.sgs.embed(pf)
+        index = {k: i for i, k in enumerate(keys)}
+        vi, ei_rows, src, dst, ng = [], [], [], [], []
+        for gi, g in enumerate(graphs):
+            base = len(vi)
+            vi.append(index[("bg", g.foreground_key)])
+            vi.extend(index[m.key] for m in g.masks)
+            ng.extend([gi] * (len(g.masks) + 1))
+            for i, j in g.edges:
+                a, b = g.masks[i], g.masks[j]
+                k = index[("pair",) + tuple(sorted((a.key, b.key)))]
+                ei_rows += [k, k]
+                src += [base + 1 + i, base + 1 + j]
+                dst += [base + 1 + j, base + 1 + i]
+        dev = self.device
+        v = emb[torch.tensor(vi, device=dev)]
+        e = emb[torch.tensor(ei_rows, device=dev, dtype=torch.int64)] if ei_rows else emb.new_zeros((0, emb.shape[1]))
+        ei = torch.tensor([src, dst], dtype=torch.int64, device=dev).reshape(2, -1)
+        logits = n.sgs(v, e, ei, torch.tensor(ng, device=dev), len(graphs))
+        tgt = torch.from_numpy(targets).to(dev)
+        loss = F.binary_cross_entropy_with_logits(logits, tgt)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        with torch.no_grad():
+            pred = torch.sigmoid(logits).cpu().numpy()
+        out = {"loss": float(loss), "mae": float(np.abs(pred - targets).mean()), "graphs": len(graphs)}
+        if len(graphs) > 2 and np.std(targets) > 1e-6 and np.std(pred) > 1e-9:
+            out["spearman"] = float(_spearman(pred, targets))
+        return out
+
+    # -- loops -------------------------------------------------------------------------
+    def run_stage(self, stage: int, steps: int) -> None:
+        params = self.stage1_params() if stage == 1 else self.stage2_params()
+        if stage == 2:
+            for p in self.nets.parameters():
+                p.requires_grad_(False)
+            for p in params:
+                p.requires_grad_(True)
+        self.opt = torch.optim.Adam(params, lr=self.cfg.lr)
+        start = self._load_state(stage, self.opt)
+        step_fn = self.stage1_step if stage == 1 else self.stage2_step
+        bar = tqdm(total=steps, initial=start, desc=f"stage {stage}", unit="step", dynamic_ncols=True)
+        acc: dict[str, list[float]] = {}
+        t0 = time.time()
+        for step in range(start, steps):
+            if step and step % 200 == 0:
+                self.source.refresh()  # pick up frames a running generator added
+            try:
+                row = step_fn()
+            except (ValueError, RuntimeError) as e:  # a degenerate frame: log and go on
+                self._log({"stage": stage, "step": step, "error": str(e)[:200]})
+                bar.update(1)
+                continue
+            for k, v in row.items():
+                acc.setdefault(k, []).append(v)
+            if (step + 1) % self.cfg.log_every == 0:
+                mean = {k: float(np.mean(v)) for k, v in acc.items()}
+                acc = {}
+                self._log({"stage": stage, "step": step + 1, "time": time.time() - t0, **mean})
+                bar.set_postfix({k: f"{v:.3f}" for k, v in mean.items() if k in ("loss", "mae", "spearman", "delete_acc")})
+            if (step + 1) % self.cfg.ckpt_every == 0 or step + 1 == steps:
+                self._save_state(stage, step + 1, self.opt)
+                plot_curves(self.log_path, self.out / "loss.png")
+            bar.update(1)
+        bar.close()
+        for p in self.nets.parameters():
+            p.requires_grad_(True)
+        for p in self.nets.backbone.frozen_parameters():
+            p.requires_grad_(False)
+
+    def run(self, stages: tuple[int, ...] = (1, 2)) -> Path:
+        meta_path = self.out / "train_config.json"
+        meta_path.write_text(json.dumps(asdict(self.cfg), indent=2))
+        t0 = time.time()
+        if 1 in stages:
+            self.run_stage(1, self.cfg.steps1)
+        if 2 in stages:
+            if 1 not in stages and (self.out / "stage1.ckpt").is_file():
+                st = torch.load(self.out / "stage1.ckpt", map_location=self.device, weights_only=False)
+                self.nets.load_state_dict(st["nets"], strict=True)
+            self.run_stage(2, self.cfg.steps2)
+        final = self.out / "rice.pt"
+        meta = {"name": "rice", "steps1": self.cfg.steps1, "steps2": self.cfg.steps2, "data": self.cfg.data,
+                "frames": len(self.source.frames), "wall_s_this_run": time.time() - t0,
+                "device": str(self.device), "params": self.nets.param_counts()}
+        save_checkpoint(self.nets, final, meta)
+        plot_curves(self.log_path, self.out / "loss.png")
+        return final
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    from scipy.stats import spearmanr
+
+    r = spearmanr(a, b).statistic
+    return 0.0 if r is None or not math.isfinite(r) else float(r)
