@@ -87,6 +87,19 @@ def intrinsics_from_xyz(xyz: np.ndarray, min_points: int = 100) -> Optional[Intr
     return Intrinsics(float(fx), float(fy), float(cx), float(cy))
 
 
+def _usable(xyz: np.ndarray, valid: Optional[np.ndarray]) -> np.ndarray:
+    """bool H×W: valid points of an H×W×3 cloud, restricted to ``valid`` when given."""
+    if xyz.ndim != 3 or xyz.shape[2] != 3:
+        raise InputError("xyz", f"expected an H×W×3 point cloud, got shape {xyz.shape}")
+    ok = valid_mask(xyz)
+    if valid is not None:
+        valid = np.asarray(valid)
+        if valid.shape != ok.shape:
+            raise InputError("valid", f"expected a mask of shape {ok.shape}, got {valid.shape}")
+        ok &= valid.astype(bool)
+    return ok
+
+
 # --------------------------------------------------------------------------- plane
 @dataclass(frozen=True)
 class Plane:
@@ -145,11 +158,7 @@ def fit_table_plane(xyz: np.ndarray, valid: Optional[np.ndarray] = None, *, iter
     ``min_inlier_fraction`` of the valid points is rejected (None).
     """
     xyz = np.asarray(xyz, dtype=np.float32)
-    if xyz.ndim != 3 or xyz.shape[2] != 3:
-        raise InputError("xyz", f"expected an H×W×3 point cloud, got shape {xyz.shape}")
-    ok = valid_mask(xyz)
-    if valid is not None:
-        ok &= np.asarray(valid, dtype=bool)
+    ok = _usable(xyz, valid)
     n_valid = int(ok.sum())
     if n_valid < max(min_points, 3):
         return None
@@ -280,11 +289,7 @@ def foreground_mask(xyz: np.ndarray, plane: Optional[Plane] = None, *, min_heigh
     ``min_component`` pixels are removed. No plane found → all False.
     """
     xyz = np.asarray(xyz, dtype=np.float32)
-    if xyz.ndim != 3 or xyz.shape[2] != 3:
-        raise InputError("xyz", f"expected an H×W×3 point cloud, got shape {xyz.shape}")
-    ok = valid_mask(xyz)
-    if valid is not None:
-        ok &= np.asarray(valid, dtype=bool)
+    ok = _usable(xyz, valid)
     out = np.zeros(xyz.shape[:2], dtype=bool)
     if plane is None:
         plane = fit_table_plane(xyz, ok, inlier_threshold=inlier_threshold, seed=seed)

@@ -290,8 +290,11 @@ def _band_below_objects(label: np.ndarray, rows: int = 40) -> np.ndarray:
 
 
 def test_foreground_on_real_ycbv_frames(ycbv_root):
-    """Measured (seed 0, defaults): object coverage 0.869–0.955 (mean 0.92) over the 15 frames,
-    table band below the objects marked foreground 0.2–6.7 %; the plane holds 56–82 % of valid points."""
+    """Measured (seed 0, defaults, all 15 frames): labelled object pixels with valid depth covered
+    0.869–0.955 (mean 0.925; the lowest, 0001/000001, loses the 1 cm band at the objects' bases and
+    depth-hole borders); label-0 table band (40 px below the objects) marked foreground 0.2–6.7 %
+    (mean 2.8 %); the plane holds 56–82 % of the valid points. Unlabelled things on the table of
+    video 0000 (keyboard, mouse, monitor foot) are foreground too, as they should be for Add."""
     frames = sorted(ycbv_root.glob("*/*-color.png"))
     assert len(frames) == 15
     cover, band_fg = [], []
@@ -308,3 +311,10 @@ def test_foreground_on_real_ycbv_frames(ycbv_root):
     assert min(cover) > 0.8, cover
     assert max(band_fg) < 0.15, band_fg
     assert float(np.mean(band_fg)) < 0.06
+
+
+def test_bad_shapes_are_input_errors():
+    with pytest.raises(InputError):
+        fit_table_plane(np.zeros((10, 10), np.float32))
+    with pytest.raises(InputError):
+        foreground_mask(np.zeros((10, 10, 3), np.float32), valid=np.ones((5, 5), bool))

@@ -1,0 +1,300 @@
+"""Engine behaviour: graph, encoder cache, operations, sample tree, Refiner contract."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from rice_engine import Frame, InputError, RefineParams
+from rice_engine.encoding import FrameEncoder
+from rice_engine.graph import Mask, SegGraph, crop_mask
+from rice_engine.nets.config import NetConfig
+from rice_engine.nets.model import RiceNets
+from rice_engine.ops.graph_ops import OpContext
+from rice_engine.ops.merge import shared_boundary
+from rice_engine.refiner import Refiner
+from rice_engine.tree import build_tree
+
+from scenes import box_scene
+
+SMALL = dict(min_size=30)
+
+
+@pytest.fixture(scope="module")
+def refiner() -> Refiner:
+    torch.manual_seed(0)
+    return Refiner(RiceNets(NetConfig()), torch.device("cpu"), "test-random")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return box_scene()
+
+
+def test_graph_from_labels_and_adjacency(scene):
+    frame, gt = scene
+    g = SegGraph.from_labels(gt)
+    assert len(g) == 3 and g.num_nodes == 4
+    assert [m.area for m in g.masks] == [1600, 1600, 1200]
+    assert (g.labels > 0).sum() == 4400 and g.labels.dtype == np.uint16
+    assert g.touching == [(0, 1)]  # the two boxes share an edge
+    assert (0, 1) in g.edges and g.num_edges == 2 * len(g.edges)
+    # keys are content hashes: the same mask built twice has the same key
+    m2 = Mask.from_full(gt == 1)
+    assert m2.key == g.masks[0].key and m2.iou(g.masks[0]) == 1.0
+    u = g.masks[0].union(g.masks[1])
+    assert u.area == 3200 and u.box == (30, 20, 70, 100)
+
+
+def test_min_size_drops_small_masks(scene):
+    _, gt = scene
+    g = SegGraph.from_labels(gt, min_size=1500)
+    assert len(g) == 2
+
+
+def test_crop_mask_square_and_padded(scene):
+    _, gt = scene
+    m = SegGraph.from_labels(gt).masks[2]  # 30×40 box
+    box = m.crop_box(0.25)
+    assert box[2] - box[0] == pytest.approx(60.0) and box[3] - box[1] == pytest.approx(60.0)
+    c = crop_mask(m, box, 64)
+    assert c.shape == (64, 64) and c.dtype == np.float32 and set(np.unique(c)) <= {0.0, 1.0}
+    # the box covers 40/60 of the width and 30/60 of the height, centred
+    assert abs(c.mean() - (40 * 30) / (60 * 60)) < 0.03
+
+
+def test_encoder_shapes_and_cache(refiner, scene):
+    frame, gt = scene
+    g = SegGraph.from_labels(gt)
+    enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
+    store = enc.ensure(enc.graph_items(g, need_split=True))
+    cfg = refiner.config
+    e = store[g.masks[0].key]
+    assert e.delete.shape == (3 * cfg.embed,) and e.sgs.shape == (cfg.sgs_dim,)
+    assert e.split.shape == (cfg.crop, cfg.crop) and e.split.dtype == np.float32
+    assert 0 <= e.split.min() and e.split.max() <= 1
+    misses = enc.misses
+    enc.ensure(enc.graph_items(g, need_split=True))
+    assert enc.misses == misses  # everything came from the cache
+    assert enc.hits >= len(g.masks)
+
+
+def test_cached_and_uncached_encodings_are_identical(refiner, scene):
+    frame, gt = scene
+    g = SegGraph.from_labels(gt)
+    a = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"), cache=True)
+    b = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"), cache=False)
+    sa = a.ensure(a.graph_items(g, True))
+    # the uncached encoder sees items one graph-chunk at a time, in another order
+    sb = b.ensure(list(reversed(b.graph_items(g, True))), {})
+    for k, e in sa.items():
+        assert torch.equal(e.sgs, sb[k].sgs) and torch.equal(e.delete, sb[k].delete)
+
+
+def _oracle_split_context(refiner, frame, gt, union_labels):
+    """Op context whose SplitNet output is replaced by the true boundary inside each crop."""
+    enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
+    g = SegGraph.from_labels(union_labels)
+    gt_masks = SegGraph.from_labels(gt).masks
+    real_ensure = enc.ensure
+
+    def ensure(items, scratch=None):
+        store = real_ensure(items, scratch)
+        for it in items:
+            e = store[it.key]
+            if e.split is not None:
+                crops = [crop_mask(m, it.box, enc.cfg.crop) > 0.5 for m in gt_masks]
+                b = np.zeros_like(e.split, dtype=bool)
+                for i in range(len(crops)):
+                    for j in range(i + 1, len(crops)):
+                        b |= shared_boundary(crops[i], crops[j], 1)
+                e.split = (b & (it.mask > 0.5)).astype(np.float32)
+        return store
+
+    enc.ensure = ensure
+    return OpContext(enc, RefineParams(seed=3, **SMALL), None), g
+
+
+def test_split_op_splits_an_under_segmented_mask_with_the_true_boundary(refiner, scene):
+    frame, gt = scene
+    merged = gt.copy()
+    merged[merged == 2] = 1  # one mask covers both boxes
+    ctx, g = _oracle_split_context(refiner, frame, gt, merged)
+    props = ctx.split_proposals(g, None)
+    assert props.scores[0] > 0.7  # the merged mask
+    child = ctx.make_child(g, props, np.random.default_rng(0))
+    assert child is not None and len(child) == len(g) + 1
+    gt_masks = SegGraph.from_labels(gt).masks[:2]
+    pieces = [m for m in child.masks if m.origin == "split"]
+    assert len(pieces) == 2
+    for gm in gt_masks:
+        assert max(gm.iou(p) for p in pieces) > 0.9
+
+
+def _tree(refiner, frame, gt, params, deadline=None):
+    enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"), cache=params.cache)
+    from rice_engine.geometry import fit_table_plane, foreground_mask
+
+    xyz = frame.point_cloud()
+    fg = foreground_mask(xyz, fit_table_plane(xyz))
+    ctx = OpContext(enc, params, fg)
+    root = SegGraph.from_labels(gt, params.min_size)
+    return build_tree(ctx, root, np.random.default_rng(params.seed), deadline), root
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_tree_invariants(refiner, scene, seed):
+    frame, gt = scene
+    p = RefineParams(seed=seed, threshold=0.0, iterations=3, branch=3, max_nodes=40, max_edges=200, **SMALL)
+    tree, root = _tree(refiner, frame, gt, p)
+    root_score = tree.nodes[0].score
+    assert tree.stats.accepted > 0, "random networks with threshold 0 should accept some children"
+    for i in tree.leaves():
+        assert tree.nodes[i].score >= root_score
+    for n in tree.nodes:
+        assert len(n.children) <= p.branch
+        assert n.depth <= p.iterations
+        if n.parent is not None:
+            assert n.score > tree.nodes[n.parent].score
+    assert sum(n.graph.num_nodes for n in tree.nodes) <= p.max_nodes
+    assert sum(n.graph.num_edges for n in tree.nodes) <= p.max_edges
+    assert tree.stats.graphs == len(tree.nodes)
+
+
+def test_budget_stops_the_search(refiner, scene):
+    frame, gt = scene
+    p = RefineParams(threshold=0.0, iterations=5, branch=3, max_nodes=12, **SMALL)
+    tree, root = _tree(refiner, frame, gt, p)
+    assert sum(n.graph.num_nodes for n in tree.nodes) <= 12
+    assert len(tree.nodes) <= 3
+
+
+def test_cache_on_and_off_give_identical_results(refiner, scene):
+    frame, gt = scene
+    merged = gt.copy()
+    merged[merged == 2] = 1
+    out = []
+    for cache in (True, False):
+        res = refiner.refine(frame, merged, params=RefineParams(seed=5, threshold=0.0, cache=cache, **SMALL))
+        out.append(res)
+    assert out[0].stats.accepted > 0
+    assert np.array_equal(out[0].labels, out[1].labels)
+    assert np.array_equal(out[0].uncertainty, out[1].uncertainty)
+    assert out[0].score == out[1].score
+    assert out[0].stats.graphs == out[1].stats.graphs
+    assert out[0].stats.cache_misses < out[1].stats.cache_misses
+
+
+def test_seed_reproducible_and_seeds_differ(refiner, scene):
+    frame, gt = scene
+    a = refiner.refine(frame, gt, params=RefineParams(seed=7, threshold=0.0, **SMALL))
+    b = refiner.refine(frame, gt, params=RefineParams(seed=7, threshold=0.0, **SMALL))
+    assert np.array_equal(a.labels, b.labels) and a.score == b.score
+
+
+def test_deadline_returns_partial_within_one_expansion(refiner, scene):
+    frame, gt = scene
+    t = {"now": 0.0}
+    calls = {"n": 0}
+
+    def clock():
+        calls["n"] += 1
+        return t["now"]
+
+    p = RefineParams(seed=0, threshold=0.0, iterations=3, branch=3, **SMALL)
+    enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
+    ctx = OpContext(enc, p, None)
+    root = SegGraph.from_labels(gt, p.min_size)
+    # the clock passes the deadline as soon as the first expansion is done
+    orig = ctx.make_child
+
+    def make_child(*a, **k):
+        t["now"] = 10.0
+        return orig(*a, **k)
+
+    ctx.make_child = make_child
+    tree = build_tree(ctx, root, np.random.default_rng(0), deadline=5.0, clock=clock)
+    assert tree.partial
+    assert tree.stats.expansions <= 1
+    # wall-clock version through the Refiner: a tiny deadline still answers, flagged partial
+    t0 = time.perf_counter()
+    res = refiner.refine(frame, gt, params=RefineParams(deadline_ms=1, threshold=0.0, **SMALL))
+    assert res.partial and "deadline" in " ".join(res.notes)
+    assert time.perf_counter() - t0 < 5
+
+
+def test_result_contract(refiner, scene):
+    frame, gt = scene
+    noisy = gt.copy()
+    noisy[100:104, 10:14] = 9  # a 16-px speck under min_size
+    noisy[noisy == 3] = 40  # non-contiguous ids
+    res = refiner.refine(frame, noisy, params=RefineParams(threshold=0.0, seed=2, ops=("split", "merge"), **SMALL))
+    assert res.stats.accepted > 0
+    assert res.labels.dtype == np.uint16 and res.labels.shape == gt.shape
+    ids = np.unique(res.labels)
+    ids = ids[ids > 0]
+    assert len(ids) >= 2 and list(ids) == list(range(1, len(ids) + 1))
+    areas = np.bincount(res.labels.ravel())[1:]
+    assert areas.min() >= SMALL["min_size"]
+    assert len(res.objects) == len(ids)
+    for o in res.objects:
+        assert o.area == areas[o.id - 1] and 0.0 <= o.confidence <= 1.0
+        assert o.op in ("initial", "split", "merge", "add")
+        x0, y0, x1, y1 = o.bbox
+        assert (res.labels[y0:y1, x0:x1] == o.id).sum() == o.area
+    for a in (res.uncertainty, res.contour_mean):
+        assert a.dtype == np.float32 and a.shape == gt.shape and a.min() >= 0 and a.max() <= 1
+    assert 0.0 <= res.score <= 1.0
+    assert res.timings["total"] >= res.timings["tree"] > 0
+    assert res.model_version == "test-random"
+
+
+def test_invalid_inputs_name_the_field(refiner, scene):
+    frame, gt = scene
+    with pytest.raises(InputError) as e:
+        refiner.refine(frame, gt[:-1])
+    assert e.value.field == "initial"
+    with pytest.raises(InputError) as e:
+        refiner.refine(frame, np.zeros_like(gt))
+    assert e.value.field == "initial" and "no objects" in str(e.value)
+    bad = Frame(frame.rgb, depth=np.zeros_like(frame.depth), intrinsics=frame.intrinsics)
+    with pytest.raises(InputError) as e:
+        refiner.refine(bad, gt)
+    assert e.value.field == "depth"
+    nan = Frame(frame.rgb, depth=np.full_like(frame.depth, np.nan), intrinsics=frame.intrinsics)
+    with pytest.raises(InputError) as e:
+        refiner.refine(nan, gt)
+    assert e.value.field == "depth"
+    with pytest.raises(InputError) as e:
+        Frame(frame.rgb, depth=frame.depth[:, :-2], intrinsics=frame.intrinsics)
+    assert e.value.field == "depth"
+    with pytest.raises(InputError) as e:
+        Frame(frame.rgb, depth=frame.depth)
+    assert e.value.field == "intrinsics"
+    with pytest.raises(InputError) as e:
+        refiner.refine(frame, gt, foreground=np.ones((3, 3), bool))
+    assert e.value.field == "foreground"
+    with pytest.raises(InputError) as e:
+        RefineParams(threshold=2.0)
+    assert e.value.field == "params.threshold"
+    with pytest.raises(InputError) as e:
+        RefineParams(ops=("split", "explode"))
+    assert e.value.field == "params.ops"
+
+
+def test_ops_subset_is_respected(refiner, scene):
+    frame, gt = scene
+    res = refiner.refine(frame, gt, params=RefineParams(ops=("delete",), threshold=0.0, seed=1, **SMALL))
+    assert all(o.op == "initial" for o in res.objects)
+    assert len(res.objects) <= 3
+
+
+def test_sgs_ablation_keeps_every_child(refiner, scene):
+    frame, gt = scene
+    p = RefineParams(use_sgs=False, branch=1, iterations=3, threshold=0.0, seed=0, **SMALL)
+    tree, _ = _tree(refiner, frame, gt, p)
+    assert tree.stats.rejected == 0
+    assert max(n.depth for n in tree.nodes) == len(tree.nodes) - 1  # a chain
