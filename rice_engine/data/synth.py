@@ -582,7 +582,7 @@ def build_scene(pb: Any, cfg: SynthConfig, rng: np.random.Generator, texdir: Pat
                           rollingFriction=0.003 if round_kind else 0.0005, spinningFriction=0.003,
                           linearDamping=0.1, angularDamping=0.3 if round_kind else 0.1)
         objects.append((body, spec))
-        for _ in range(40):
+        for _ in range(30):
             pb.stepSimulation()
         top = max(pb.getAABB(b)[1][2] for b, _ in objects)
     for _ in range(cfg.settle_steps // 2):
@@ -605,8 +605,8 @@ def build_scene(pb: Any, cfg: SynthConfig, rng: np.random.Generator, texdir: Pat
         "lightDirection": [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)],
         "lightColor": (1.0 - rng.uniform(0, 0.15, 3)).tolist(),
         "lightDistance": float(rng.uniform(2.0, 5.0)),
-        "lightAmbientCoeff": float(rng.uniform(0.35, 0.7)),
-        "lightDiffuseCoeff": float(rng.uniform(0.3, 0.7)),
+        "lightAmbientCoeff": float(rng.uniform(0.25, 0.6)),
+        "lightDiffuseCoeff": float(rng.uniform(0.35, 0.8)),
         "lightSpecularCoeff": float(rng.uniform(0.0, 0.3)),
         "shadow": int(rng.random() < cfg.shadow_prob),
     }

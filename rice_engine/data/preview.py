@@ -1,0 +1,104 @@
+"""Contact sheet: RGB | depth | ground truth | simulated initial segmentation, a row per frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+
+from .. import io
+from ..types import InputError
+from .frame_format import list_frames, read_frame
+from .perturb import simulate_initial
+
+
+def label_palette(n: int, seed: int = 7) -> np.ndarray:
+    """uint8 (n+1)×3 random bright colours; entry 0 is black."""
+    rng = np.random.default_rng(seed)
+    hsv = np.stack([rng.integers(0, 180, n + 1), rng.integers(150, 256, n + 1), rng.integers(170, 256, n + 1)], 1)
+    pal = cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0]
+    pal[0] = 0
+    return pal
+
+
+def colour_labels(labels: np.ndarray, rgb: Optional[np.ndarray] = None, seed: int = 7) -> np.ndarray:
+    """uint16 H×W → uint8 H×W×3: random colour per id over a dimmed grey RGB, with white contours."""
+    pal = label_palette(int(labels.max()) if labels.size else 0, seed)
+    col = pal[labels]
+    if rgb is not None:
+        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None].astype(np.float32) * 0.45
+        fg = (labels > 0)[..., None]
+        col = np.where(fg, 0.7 * col + 0.3 * grey, grey).astype(np.uint8)
+    edge = cv2.morphologyEx(labels.astype(np.uint16), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    col = col.copy()
+    col[edge & (labels > 0)] = 255
+    return col
+
+
+def colour_depth(depth: np.ndarray) -> np.ndarray:
+    """float32 metres H×W → uint8 RGB (turbo, near = red... far = blue, 2–98 % range); invalid black."""
+    ok = np.isfinite(depth) & (depth > 0)
+    out = np.zeros(depth.shape + (3,), np.uint8)
+    if not ok.any():
+        return out
+    lo, hi = np.percentile(depth[ok], [2, 98])
+    t = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
+    cm = cv2.applyColorMap(((1 - t) * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    out[ok] = cv2.cvtColor(cm, cv2.COLOR_BGR2RGB)[ok]
+    return out
+
+
+def _caption(img: np.ndarray, text: str) -> np.ndarray:
+    img = np.ascontiguousarray(img)
+    cv2.rectangle(img, (0, 0), (img.shape[1], 18), (0, 0, 0), -1)
+    cv2.putText(img, text, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def pick_frames(root: Path, n: int) -> list[Path]:
+    """``n`` frames spread evenly over the sorted frames under ``root``."""
+    frames = list_frames(root)
+    if not frames:
+        raise InputError("dir", f"no frames under {root}")
+    if len(frames) <= n:
+        return frames
+    idx = np.linspace(0, len(frames) - 1, n).round().astype(int)
+    return [frames[i] for i in idx]
+
+
+def contact_sheet(frames: Sequence[Path], profile: str = "uoisnet3d", seed: int = 0, cell_width: int = 320) -> np.ndarray:
+    """uint8 RGB image: one row per frame folder, four captioned columns."""
+    rows = []
+    for k, folder in enumerate(frames):
+        frame, gt, _ = read_frame(folder)
+        if gt is None:
+            gt = np.zeros(frame.rgb.shape[:2], np.uint16)
+        init = simulate_initial(gt, profile, seed=seed + k, depth=frame.depth, rgb=frame.rgb)
+        h, w = frame.rgb.shape[:2]
+        ch = int(round(h * cell_width / w))
+        cells = []
+        name = f"{folder.parent.name}/{folder.name}"
+        for img, cap, interp in (
+            (frame.rgb, f"{name}", cv2.INTER_AREA),
+            (colour_depth(frame.depth), f"depth {np.nanmin(np.where(frame.depth > 0, frame.depth, np.nan)):.2f}-"
+                                        f"{np.nanmax(frame.depth):.2f} m", cv2.INTER_NEAREST),
+            (colour_labels(gt, frame.rgb), f"ground truth: {len(np.unique(gt)) - (gt == 0).any()} objects", cv2.INTER_NEAREST),
+            (colour_labels(init, frame.rgb), f"initial ({profile}): {int(init.max())} segments", cv2.INTER_NEAREST),
+        ):
+            cells.append(_caption(cv2.resize(img, (cell_width, ch), interpolation=interp), cap))
+        rows.append(np.concatenate(cells, axis=1))
+    width = max(r.shape[1] for r in rows)
+    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows]
+    return np.concatenate(rows, axis=0)
+
+
+def write_contact_sheet(root: Path, out: Path, frames: int = 4, profile: str = "uoisnet3d", seed: int = 0,
+                        cell_width: int = 320) -> Path:
+    """Pick frames under ``root``, draw the sheet and write it (PNG or JPEG by suffix)."""
+    sheet = contact_sheet(pick_frames(Path(root), frames), profile, seed, cell_width)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    io.write_rgb(out, sheet)
+    return out

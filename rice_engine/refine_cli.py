@@ -1,0 +1,84 @@
+"""``rice refine``: refine one frame from files; write labels, uncertainty and an overlay picture."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("refine", help="refine the initial segmentation of one RGB-D frame",
+                       description="Writes labels.png (uint16 ids 1..N), uncertainty.png (uint8, ×255), "
+                                   "result.json and, with --viz, overlay.png (initial | refined | uncertainty).")
+    p.add_argument("--rgb", required=True, help="colour image (PNG/JPEG)")
+    p.add_argument("--depth", required=True, help="depth: uint16 PNG (× --depth-scale metres) or float32 .npy metres")
+    p.add_argument("--intrinsics", required=True, help="JSON with fx, fy, cx, cy")
+    p.add_argument("--initial", help="initial segmentation label PNG (default: the classical segmenter)")
+    p.add_argument("--foreground", help="optional foreground mask PNG for the Add operation")
+    p.add_argument("--depth-scale", type=float, default=0.001, help="metres per depth PNG unit (default 0.001)")
+    p.add_argument("--weights", help="checkpoint (default: the shipped weights)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--out", default="rice_out", help="output folder (default ./rice_out)")
+    p.add_argument("--viz", action="store_true", help="also write overlay.png")
+    p.add_argument("--gt", help="ground-truth labels: print the paper metrics before and after")
+    for name, default, help_ in (("iterations", 3, "K"), ("branch", 3, "B"), ("perturbations", 3, None),
+                                 ("max-nodes", 350, None), ("max-edges", 1750, None), ("seed", 0, None),
+                                 ("min-size", 250, "minimum mask area (px)")):
+        p.add_argument(f"--{name}", type=int, default=default, help=help_)
+    p.add_argument("--threshold", type=float, default=0.7)
+    p.add_argument("--deadline-ms", type=float, default=None)
+    p.add_argument("--no-cache", action="store_true", help="encode every graph from scratch (reference behaviour)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from . import io
+    from .refiner import Refiner
+    from .types import Frame, InputError, RefineParams
+
+    try:
+        rgb = io.read_rgb(args.rgb)
+        depth = io.read_depth(args.depth, args.depth_scale)
+        frame = Frame(rgb, depth=depth, intrinsics=io.read_intrinsics(args.intrinsics))
+        if args.initial:
+            initial = io.read_labels(args.initial)
+        else:
+            from .initial import segment
+
+            initial = segment(frame)
+        fg = io.read_labels(args.foreground) > 0 if args.foreground else None
+        params = RefineParams(iterations=args.iterations, branch=args.branch, perturbations=args.perturbations,
+                              threshold=args.threshold, max_nodes=args.max_nodes, max_edges=args.max_edges,
+                              deadline_ms=args.deadline_ms, seed=args.seed, cache=not args.no_cache,
+                              min_size=args.min_size)
+        refiner = Refiner.load(args.weights, device=args.device)
+        res = refiner.refine(frame, initial, foreground=fg, params=params)
+    except InputError as e:
+        print(f"rice refine: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    io.write_labels(out / "labels.png", res.labels)
+    (out / "uncertainty.png").write_bytes(io.encode_uncertainty(res.uncertainty))
+    summary = res.summary()
+    if args.gt:
+        from .metrics import frame_metrics
+
+        gt = io.read_labels(args.gt)
+        summary["metrics"] = {"initial": frame_metrics(initial, gt), "refined": frame_metrics(res.labels, gt)}
+    (out / "result.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.viz:
+        from .viz import refinement_figure, save_rgb
+
+        gt = io.read_labels(args.gt) if args.gt else None
+        save_rgb(out / "overlay.png", refinement_figure(rgb, initial, res.labels, res.uncertainty, gt))
+    s = res.stats
+    print(f"{len(res.objects)} objects (initial {len(set(initial.ravel()) - {0})}), score {res.score:.3f}, "
+          f"{s.graphs} graphs, {s.accepted} accepted / {s.rejected} rejected, "
+          f"{res.timings['total'] * 1000:.0f} ms{' (partial)' if res.partial else ''} → {out}")
+    if args.gt:
+        a, b = summary["metrics"]["initial"], summary["metrics"]["refined"]
+        print(f"F_n@.75 {a['Fn@.75']:.3f} → {b['Fn@.75']:.3f}   overlap F_n {a['overlap_Fn']:.3f} → {b['overlap_Fn']:.3f}")
+    return 0

@@ -1,0 +1,99 @@
+"""Pictures a person can look at: label overlays, uncertainty maps, side-by-side panels."""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+
+
+def label_colours(n: int, seed: int = 3) -> np.ndarray:
+    """uint8 [n+1, 3] distinct-ish RGB colours; row 0 (background) is black."""
+    rng = np.random.default_rng(seed)
+    hsv = np.stack([np.linspace(0, 179, n, endpoint=False), np.full(n, 200), np.full(n, 255)], 1)
+    hsv = hsv[rng.permutation(n)] if n else hsv
+    rgb = cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0] if n else np.zeros((0, 3), np.uint8)
+    return np.vstack([np.zeros((1, 3), np.uint8), rgb])
+
+
+def colorize_labels(labels: np.ndarray) -> np.ndarray:
+    """uint8 H×W×3 RGB: a colour per id, black background."""
+    ids, inv = np.unique(labels, return_inverse=True)
+    n = len(ids) - (1 if ids[0] == 0 else 0)
+    pal = label_colours(max(n, 0))
+    idx = inv.reshape(labels.shape) + (0 if ids[0] == 0 else 1)
+    return pal[idx]
+
+
+def overlay(rgb: np.ndarray, labels: np.ndarray, alpha: float = 0.5, contours: bool = True) -> np.ndarray:
+    """RGB with coloured, outlined instances."""
+    col = colorize_labels(labels)
+    out = rgb.copy()
+    m = labels > 0
+    out[m] = (rgb[m] * (1 - alpha) + col[m] * alpha).astype(np.uint8)
+    if contours:
+        edge = (cv2.morphologyEx(labels.astype(np.uint16), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0) & m
+        out[edge] = 255
+    return out
+
+
+def heatmap(values: np.ndarray, rgb: Optional[np.ndarray] = None) -> np.ndarray:
+    """[0,1] map → RGB heat colours, blended over a dimmed grey image if given."""
+    v = np.clip(values, 0, 1)
+    heat = cv2.cvtColor(cv2.applyColorMap((v * 255).astype(np.uint8), cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+    if rgb is None:
+        return heat
+    grey = cv2.cvtColor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+    a = (v > 0.02)[..., None] * 0.85
+    return (grey * 0.5 * (1 - a) + heat * a).astype(np.uint8)
+
+
+def depth_colour(depth: np.ndarray) -> np.ndarray:
+    d = np.nan_to_num(depth.astype(np.float32))
+    ok = d > 0
+    if not ok.any():
+        return np.zeros(d.shape + (3,), np.uint8)
+    lo, hi = np.percentile(d[ok], [2, 98])
+    v = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
+    out = cv2.cvtColor(cv2.applyColorMap((v * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS), cv2.COLOR_BGR2RGB)
+    out[~ok] = 0
+    return out
+
+
+def titled(img: np.ndarray, title: str) -> np.ndarray:
+    bar = np.full((24, img.shape[1], 3), 255, np.uint8)
+    cv2.putText(bar, title, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.vstack([bar, img])
+
+
+def panels(images: Sequence[np.ndarray], titles: Sequence[str], width: Optional[int] = None) -> np.ndarray:
+    """Side-by-side titled panels, each resized to ``width`` px wide if given."""
+    out = []
+    for img, t in zip(images, titles):
+        if width is not None and img.shape[1] != width:
+            h = int(round(img.shape[0] * width / img.shape[1]))
+            img = cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA)
+        out.append(titled(img, t))
+    hmax = max(o.shape[0] for o in out)
+    out = [np.vstack([o, np.full((hmax - o.shape[0], o.shape[1], 3), 255, np.uint8)]) for o in out]
+    sep = np.full((hmax, 4, 3), 255, np.uint8)
+    row = [out[0]]
+    for o in out[1:]:
+        row += [sep, o]
+    return np.hstack(row)
+
+
+def refinement_figure(rgb: np.ndarray, initial: np.ndarray, refined: np.ndarray, uncertainty: np.ndarray,
+                      gt: Optional[np.ndarray] = None, width: int = 320) -> np.ndarray:
+    imgs = [overlay(rgb, initial), overlay(rgb, refined), heatmap(uncertainty, rgb)]
+    titles = [f"initial ({len(np.unique(initial)) - 1})", f"refined ({len(np.unique(refined)) - 1})",
+              "contour uncertainty"]
+    if gt is not None:
+        imgs.append(overlay(rgb, gt))
+        titles.append(f"ground truth ({len(np.unique(gt)) - 1})")
+    return panels(imgs, titles, width)
+
+
+def save_rgb(path, img: np.ndarray) -> None:
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
