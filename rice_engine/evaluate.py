@@ -238,18 +238,59 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "eval", help="score predicted label PNGs against ground truth (paper metrics)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("pred_dir", type=Path, metavar="PRED_DIR", help="folder of predicted label PNGs (searched recursively)")
-    p.add_argument("gt_dir", type=Path, metavar="GT_DIR", help="folder of ground-truth label PNGs (searched recursively)")
+    p.add_argument("pred_dir", type=Path, nargs="?", metavar="PRED_DIR", help="folder of predicted label PNGs (searched recursively)")
+    p.add_argument("gt_dir", type=Path, nargs="?", metavar="GT_DIR", help="folder of ground-truth label PNGs (searched recursively)")
     p.add_argument("--gt-format", choices=GT_FORMATS, default="auto", help="ground-truth label convention (default: auto)")
     p.add_argument("--pred-name", default=GT_NAME, metavar="FILE",
                    help="a prediction's file name inside a frame folder (default: labels.png; e.g. initial.png)")
     p.add_argument("--name", default=None, help="the method's row name in the table (default: PRED_DIR's name)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT.json", help="also write per-frame and mean metrics")
-    # `rice eval --experiment …` (lead): add its option here; _run fills `results` with one entry per method.
+    g = p.add_argument_group("experiments (instead of PRED_DIR GT_DIR): the paper's experiments on a labelled dataset")
+    g.add_argument("--experiment", default=None, metavar="NAMES",
+                   help="comma-separated subset of sota,ablation,ranking,ops, or 'all'")
+    g.add_argument("--data", default=None, help="labelled frames (our format, ycbv, ocid, osd)")
+    g.add_argument("--format", default="auto", help="dataset format of --data (default: auto)")
+    g.add_argument("--methods", default="uoisnet3d,ucn,maskrcnn,pointgroup,classical",
+                   help="initial methods: simulated profiles and/or 'classical'")
+    g.add_argument("--seeds", type=int, default=5, help="RICE runs per method (default 5)")
+    g.add_argument("--limit", type=int, default=None, help="use at most this many frames (spread over the set)")
+    g.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
+    g.add_argument("--device", default="auto")
+    g.add_argument("--md", type=Path, default=None, help="also write the tables as Markdown")
     p.set_defaults(func=_run)
 
 
+def _run_experiments(args: argparse.Namespace) -> int:
+    from .experiments import EXPERIMENTS, markdown, run_experiments
+
+    names = EXPERIMENTS if args.experiment == "all" else tuple(n.strip() for n in args.experiment.split(","))
+    bad = [n for n in names if n not in EXPERIMENTS]
+    if bad or not args.data:
+        print(f"rice eval: error: --experiment takes {','.join(EXPERIMENTS)} or all, and needs --data"
+              + (f" (unknown: {bad})" if bad else ""), file=sys.stderr)
+        return 2
+    out = run_experiments(names, args.data, args.format, weights=args.weights,
+                          methods=[m.strip() for m in args.methods.split(",") if m.strip()],
+                          seeds=args.seeds, limit=args.limit, device=args.device)
+    md = markdown(out)
+    print(md)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    if args.md is not None:
+        args.md.parent.mkdir(parents=True, exist_ok=True)
+        args.md.write_text(md + "\n")
+        print(f"wrote {args.md}")
+    return 0
+
+
 def _run(args: argparse.Namespace) -> int:
+    if args.experiment:
+        return _run_experiments(args)
+    if args.pred_dir is None or args.gt_dir is None:
+        print("rice eval: error: give PRED_DIR and GT_DIR, or --experiment with --data", file=sys.stderr)
+        return 2
     results: dict[str, dict[str, Any]] = {}
     try:
         name = args.name or Path(args.pred_dir).resolve().name or str(args.pred_dir)

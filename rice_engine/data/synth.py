@@ -311,48 +311,66 @@ def _tex_wood(rng: np.random.Generator, s: int) -> np.ndarray:
     return np.clip(base * shade[..., None], 0, 1)
 
 
+_OBJECT_PHOTOS = ("astronaut", "chelsea", "coffee", "rocket", "immunohistochemistry", "hubble_deep_field", "camera",
+                  "coins", "page", "text", "colorwheel", "tex256.png", "duckCM.png", "jenga/jenga.png",
+                  "domino/domino.jpg", "laikago/laikago_tex.jpg", "uvmap.png")
+_SURFACE_PHOTOS = ("brick", "grass", "gravel", "moon", "table/table.png", "tray/tray.jpg")
+
+
 @functools.lru_cache(maxsize=None)
-def _photo_sources() -> tuple[np.ndarray, ...]:
-    """uint8 RGB photos/textures bundled with scikit-image and pybullet_data (no download)."""
+def _photo(name: str) -> Optional[np.ndarray]:
+    """uint8 RGB photo/texture bundled with scikit-image (a name) or pybullet_data (a path); no download."""
+    if "." in name:
+        p = pybullet_data_dir() / name
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR) if p.is_file() else None
+        return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     import skimage.data as skd
 
-    out = []
-    for name in ("astronaut", "chelsea", "coffee", "rocket", "immunohistochemistry", "hubble_deep_field",
-                 "brick", "grass", "gravel", "camera", "coins", "page", "text", "moon", "colorwheel"):
-        try:
-            a = getattr(skd, name)()
-        except Exception:  # a data file missing from this install
-            continue
-        if a.ndim == 2:
-            a = np.repeat(a[..., None], 3, axis=2)
-        out.append(np.ascontiguousarray(a[..., :3].astype(np.uint8)))
-    for rel in ("tex256.png", "checker_grid.jpg", "table/table.png", "tray/tray.jpg", "domino/domino.jpg",
-                "duckCM.png", "jenga/jenga.png", "laikago/laikago_tex.jpg"):
-        p = pybullet_data_dir() / rel
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR) if p.is_file() else None
-        if img is not None:
-            out.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-    return tuple(out)
+    try:
+        a = getattr(skd, name)()
+    except Exception:  # a data file missing from this install
+        return None
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    return np.ascontiguousarray(a[..., :3].astype(np.uint8))
 
 
-def _tex_photo(rng: np.random.Generator, s: int, tint: bool = True) -> np.ndarray:
-    srcs = _photo_sources()
+def _photo_crop(rng: np.random.Generator, s: int, names: tuple[str, ...]) -> np.ndarray:
+    srcs = [a for a in (_photo(n) for n in names) if a is not None]
     src = srcs[int(rng.integers(len(srcs)))]
     h, w = src.shape[:2]
     c = int(rng.integers(min(h, w) // 3, min(h, w) + 1))
     y0, x0 = int(rng.integers(0, h - c + 1)), int(rng.integers(0, w - c + 1))
     img = cv2.resize(src[y0:y0 + c, x0:x0 + c], (s, s), interpolation=cv2.INTER_AREA).astype(np.float64) / 255.0
-    if tint and rng.random() < 0.5:
+    if rng.random() < 0.5:
         img = np.clip(img * (0.5 + _hsv_colour(rng)), 0, 1)
     return img
+
+
+def _tex_photo(rng: np.random.Generator, s: int) -> np.ndarray:
+    return _photo_crop(rng, s, _OBJECT_PHOTOS)
+
+
+def _tex_surface_photo(rng: np.random.Generator, s: int) -> np.ndarray:
+    return _photo_crop(rng, s, _SURFACE_PHOTOS)
+
+
+def _tex_plain(rng: np.random.Generator, s: int) -> np.ndarray:
+    """Surfaces: a muted colour with faint noise (laminate, painted walls, cloth)."""
+    hsv = np.array([[[rng.uniform(0, 180), rng.uniform(0.0, 0.5) * 255, rng.uniform(0.25, 0.95) * 255]]], np.uint8)
+    base = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0] / 255.0
+    n = 0.5 * _smooth_noise(rng, s, int(rng.integers(4, 32))) + 0.5 * rng.random((s, s))
+    amp = rng.uniform(0.02, 0.12)
+    return np.clip(base * (1 - amp + amp * 2 * n[..., None]), 0, 1)
 
 
 OBJECT_TEXTURES = {"stripes": _tex_stripes, "checker": _tex_checker, "blotches": _tex_blotches,
                    "label": _tex_label, "noise": _tex_noise, "photo": _tex_photo}
 OBJECT_TEXTURE_WEIGHTS = {"stripes": 0.12, "checker": 0.06, "blotches": 0.12, "label": 0.35, "noise": 0.15, "photo": 0.2}
-SURFACE_TEXTURES = {"wood": _tex_wood, "noise": _tex_noise, "photo": _tex_photo, "checker": _tex_checker,
-                    "blotches": _tex_blotches, "stripes": _tex_stripes}
-SURFACE_TEXTURE_WEIGHTS = {"wood": 0.3, "noise": 0.3, "photo": 0.25, "checker": 0.05, "blotches": 0.05, "stripes": 0.05}
+SURFACE_TEXTURES = {"wood": _tex_wood, "plain": _tex_plain, "surface_photo": _tex_surface_photo, "noise": _tex_noise,
+                    "checker": _tex_checker, "blotches": _tex_blotches}
+SURFACE_TEXTURE_WEIGHTS = {"wood": 0.3, "plain": 0.35, "surface_photo": 0.2, "noise": 0.08, "checker": 0.03,
+                           "blotches": 0.04}
 
 
 def _choose(rng: np.random.Generator, weights: dict[str, float]) -> str:

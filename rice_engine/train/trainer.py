@@ -85,17 +85,14 @@ class FrameSource:
             frame, labels, _ = read_frame(folder)
             if labels is None or labels.max() == 0:
                 continue
-            depth = frame.depth
             if self.depth_noise:
-                depth = _noisy_depth(depth, frame.intrinsics, self.rng)
-            return frame.rgb, depth_to_xyz(depth, frame.intrinsics), labels
+                from ..data.noise import noisy_point_cloud
+
+                xyz = noisy_point_cloud(frame.depth, frame.intrinsics, self.rng)
+            else:
+                xyz = depth_to_xyz(frame.depth, frame.intrinsics)
+            return frame.rgb, xyz, labels
         raise RuntimeError("no labelled frames found after 20 tries")
-
-
-def _noisy_depth(depth: np.ndarray, intrinsics, rng: np.random.Generator) -> np.ndarray:
-    from ..data import noise
-
-    return noise.augment_depth(depth, rng)
 
 
 # ------------------------------------------------------------------------------- stage 1 examples
@@ -248,7 +245,7 @@ class Trainer:
             valid = F.max_pool2d(valid[:, None], 3, 1, 1)[:, 0]  # the mask and a 1-px rim
             l_split = balanced_bce(logits, tgt.to(self.device), valid)
             total = total + l_split
-            losses["split"] = float(l_split)
+            losses["split"] = float(l_split.detach())
             with torch.no_grad():
                 p = torch.sigmoid(logits) * msk[:ns, 0]
                 t = tgt.to(self.device) > 0.5
@@ -260,12 +257,12 @@ class Trainer:
             dt = torch.tensor(dl, device=self.device)
             l_del = F.binary_cross_entropy_with_logits(dlog, dt)
             total = total + l_del
-            losses["delete"] = float(l_del)
+            losses["delete"] = float(l_del.detach())
             losses["delete_acc"] = float(((dlog > 0) == (dt > 0.5)).float().mean())
         self.opt.zero_grad(set_to_none=True)
         total.backward()
         self.opt.step()
-        losses["loss"] = float(total)
+        losses["loss"] = float(total.detach())
         return losses
 
     # -- stage 2 -----------------------------------------------------------------------
@@ -334,7 +331,7 @@ class Trainer:
         self.opt.step()
         with torch.no_grad():
             pred = torch.sigmoid(logits).cpu().numpy()
-        out = {"loss": float(loss), "mae": float(np.abs(pred - targets).mean()), "graphs": len(graphs)}
+        out = {"loss": float(loss.detach()), "mae": float(np.abs(pred - targets).mean()), "graphs": len(graphs)}
         if len(graphs) > 2 and np.std(targets) > 1e-6 and np.std(pred) > 1e-9:
             out["spearman"] = float(_spearman(pred, targets))
         return out

@@ -1,0 +1,231 @@
+"""The paper's experiments on our data (``rice eval --experiment …``).
+
+* ``sota``: initial vs RICE for each initial method (simulated profiles and the
+  classical segmenter), mean ± std over seeds (paper Fig. "SOTA improvements").
+* ``ablation``: SO-Nets only (B=1, K=5, every child kept, last graph returned)
+  vs SO-Nets + SGS-Net (paper Table 2).
+* ``ranking``: nDCG of the ranking of the SO-Nets-only chain by SGS-Net vs by
+  chain order (SO-Nets) vs the worst ranking, and SGS-Net's MAE against the
+  ground-truth score 0.8·F + 0.2·F@.75 (paper Table 3).
+* ``ops``: split only, merge only, delete/add only (appendix table).
+
+Initial segmentations of a frame are fixed (seeded by the frame index), the
+RICE seed varies, as in the paper's 5 runs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from .metrics import METRIC_KEYS, frame_metrics, graph_score_target, mean_metrics
+from .types import Frame, RefineParams
+
+EXPERIMENTS = ("sota", "ablation", "ranking", "ops")
+DEFAULT_METHODS = ("uoisnet3d", "ucn", "maskrcnn", "pointgroup", "classical")
+TABLE_KEYS = ("overlap_Pn", "overlap_Rn", "overlap_Fn", "boundary_Pn", "boundary_Rn", "boundary_Fn", "F@.75", "Fn@.75")
+
+
+def load_frames(root: str, fmt: str = "auto", limit: Optional[int] = None) -> list[tuple[str, Frame, np.ndarray]]:
+    from .data.loaders import load_dataset
+
+    ds = load_dataset(root, fmt)
+    n = len(ds) if limit is None else min(limit, len(ds))
+    # spread a limited selection over the whole dataset (scenes are stored in order)
+    idx = np.unique(np.linspace(0, len(ds) - 1, n).round().astype(int)) if n else []
+    out = []
+    for i in idx:
+        s = ds[int(i)]
+        out.append((s.name, s.frame, s.labels))
+    return out
+
+
+def initial_segmentation(method: str, frame: Frame, gt: np.ndarray, index: int) -> np.ndarray:
+    if method == "classical":
+        from .initial import segment
+
+        return segment(frame)
+    from .data.perturb import simulate_initial
+
+    return simulate_initial(gt, method, seed=1000 + index, depth=frame.depth, rgb=frame.rgb)
+
+
+def _summary(per_seed: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    return {k: {"mean": float(np.mean([r[k] for r in per_seed])), "std": float(np.std([r[k] for r in per_seed]))}
+            for k in METRIC_KEYS}
+
+
+def refine_dataset(refiner, frames, initials, params: RefineParams, seeds: Sequence[int], bar=None) -> dict[str, Any]:
+    per_seed = []
+    times = []
+    for seed in seeds:
+        rows = []
+        for (name, frame, gt), init in zip(frames, initials):
+            res = refiner.refine(frame, init, params=replace(params, seed=seed))
+            rows.append(frame_metrics(res.labels, gt))
+            times.append(res.timings["total"])
+            if bar is not None:
+                bar.update(1)
+        per_seed.append(mean_metrics(rows))
+    return {"metrics": _summary(per_seed), "per_seed": per_seed, "sec_per_frame": float(np.mean(times))}
+
+
+def run_sota(refiner, frames, methods, seeds, params, ops=None, label="sota") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    bar = tqdm(total=len(methods) * len(seeds) * len(frames), desc=label, unit="frame")
+    for method in methods:
+        initials = [initial_segmentation(method, f, gt, i) for i, (_, f, gt) in enumerate(frames)]
+        init_m = mean_metrics([frame_metrics(init, gt) for init, (_, _, gt) in zip(initials, frames)])
+        p = params if ops is None else replace(params, ops=ops)
+        rice = refine_dataset(refiner, frames, initials, p, seeds, bar)
+        out[method] = {"initial": init_m, "rice": rice["metrics"], "per_seed": rice["per_seed"],
+                       "sec_per_frame": rice["sec_per_frame"]}
+    bar.close()
+    return out
+
+
+def run_ablation(refiner, frames, method, seeds, params) -> dict[str, Any]:
+    initials = [initial_segmentation(method, f, gt, i) for i, (_, f, gt) in enumerate(frames)]
+    bar = tqdm(total=2 * len(seeds) * len(frames), desc="ablation", unit="frame")
+    so_only = replace(params, branch=1, iterations=5, use_sgs=False)
+    out = {"method": method,
+           "initial": mean_metrics([frame_metrics(i, gt) for i, (_, _, gt) in zip(initials, frames)]),
+           "so_nets": refine_dataset(refiner, frames, initials, so_only, seeds, bar)["metrics"],
+           "so_nets+sgs_net": refine_dataset(refiner, frames, initials, params, seeds, bar)["metrics"]}
+    bar.close()
+    return out
+
+
+def ndcg(relevance_in_ranked_order: Sequence[float]) -> float:
+    """nDCG of a ranking given the relevance of its items in ranked order (paper: (2^rel − 1)/log2(i + 1))."""
+    rel = np.asarray(relevance_in_ranked_order, dtype=np.float64)
+    disc = 1.0 / np.log2(np.arange(2, rel.size + 2))
+    dcg = float(((2.0 ** rel - 1.0) * disc).sum())
+    ideal = float(((2.0 ** np.sort(rel)[::-1] - 1.0) * disc).sum())
+    return dcg / ideal if ideal > 0 else 1.0
+
+
+def run_ranking(refiner, frames, method, seeds, params) -> dict[str, Any]:
+    """The SO-Nets-only chain of graphs (B=1, K=5) ranked three ways."""
+    from .encoding import FrameEncoder
+    from .graph import SegGraph
+    from .ops.graph_ops import OpContext
+    from .tree import build_tree, score_graphs
+
+    p0 = replace(params, branch=1, iterations=5, use_sgs=False)
+    res: dict[str, list[float]] = {"sgs": [], "so": [], "min": [], "mae": []}
+    bar = tqdm(total=len(seeds) * len(frames), desc="ranking", unit="frame")
+    for seed in seeds:
+        for i, (name, frame, gt) in enumerate(frames):
+            init = initial_segmentation(method, frame, gt, i)
+            xyz = frame.point_cloud()
+            enc = FrameEncoder(refiner.nets, frame.rgb, xyz, device=refiner._device)
+            fg = refiner._estimate_foreground(xyz, np.isfinite(xyz).all(2) & (xyz[..., 2] > 0))
+            ctx = OpContext(enc, replace(p0, seed=seed), fg)
+            tree = build_tree(ctx, SegGraph.from_labels(init, p0.min_size), np.random.default_rng(seed))
+            graphs = [n.graph for n in tree.nodes]  # chain order: root, child, grandchild, ...
+            bar.update(1)
+            if len(graphs) < 2:
+                continue
+            truth = np.array([graph_score_target(g.labels, gt) for g in graphs])
+            sgs = np.array(score_graphs(ctx, graphs, [None] * len(graphs)))
+            # relevance in {0..K}: rank of each graph by its true score (best = K)
+            rel = np.empty(len(graphs))
+            rel[np.argsort(truth, kind="stable")] = np.arange(len(graphs))
+            res["sgs"].append(ndcg(rel[np.argsort(-sgs, kind="stable")]))
+            res["so"].append(ndcg(rel[::-1]))  # later in the chain = ranked higher
+            res["min"].append(ndcg(np.sort(rel)))
+            res["mae"].append(float(np.abs(sgs - truth).mean()))
+    bar.close()
+    return {"method": method, "chains": len(res["sgs"]),
+            **{k: {"mean": float(np.mean(v)) if v else float("nan"), "std": float(np.std(v)) if v else float("nan")}
+               for k, v in res.items()}}
+
+
+def run_ops(refiner, frames, methods, seeds, params) -> dict[str, Any]:
+    out = {}
+    for label, ops in (("split", ("split",)), ("merge", ("merge",)), ("delete/add", ("delete", "add"))):
+        out[label] = run_sota(refiner, frames, methods, seeds, params, ops=ops, label=f"ops:{label}")
+    return out
+
+
+# --------------------------------------------------------------------------------------- report
+def _pct(v: float) -> str:
+    return f"{100 * v:.1f}"
+
+
+def markdown(results: dict[str, Any]) -> str:
+    lines: list[str] = []
+    hdr = "| method | " + " | ".join(["Overlap P_n", "R_n", "F_n", "Boundary P_n", "R_n", "F_n", "F@.75", "F_n@.75"]) + " |"
+    sep = "|---" * (len(TABLE_KEYS) + 1) + "|"
+    if "sota" in results:
+        lines += ["### SOTA improvement (initial → RICE, mean ± std over seeds)", "", hdr, sep]
+        for method, r in results["sota"].items():
+            lines.append(f"| {method} initial | " + " | ".join(_pct(r["initial"][k]) for k in TABLE_KEYS) + " |")
+            lines.append(f"| {method} + RICE | " + " | ".join(
+                f"{_pct(r['rice'][k]['mean'])} ± {_pct(r['rice'][k]['std'])}" for k in TABLE_KEYS) + " |")
+        rel = [(r["rice"]["Fn@.75"]["mean"] - r["initial"]["Fn@.75"]) / max(r["initial"]["Fn@.75"], 1e-9)
+               for r in results["sota"].values()]
+        lines += ["", "Relative F_n@.75 gain per method: " + ", ".join(
+            f"{m} {100 * g:+.1f} %" for m, g in zip(results["sota"], rel)) + f"; mean {100 * np.mean(rel):+.1f} %", ""]
+    if "ablation" in results:
+        a = results["ablation"]
+        lines += [f"### Ablation (initial: {a['method']})", "", hdr, sep,
+                  "| initial | " + " | ".join(_pct(a["initial"][k]) for k in TABLE_KEYS) + " |"]
+        for name in ("so_nets", "so_nets+sgs_net"):
+            lines.append(f"| {name} | " + " | ".join(
+                f"{_pct(a[name][k]['mean'])} ({_pct(a[name][k]['std'])})" for k in TABLE_KEYS) + " |")
+        lines.append("")
+    if "ranking" in results:
+        r = results["ranking"]
+        lines += [f"### SGS-Net ranking (initial: {r['method']}, {r['chains']} chains)", "",
+                  "| | MAE | nDCG |", "|---|---|---|",
+                  f"| Minimum | – | {r['min']['mean']:.3f} ({r['min']['std']:.3f}) |",
+                  f"| SO-Nets | – | {r['so']['mean']:.3f} ({r['so']['std']:.3f}) |",
+                  f"| SGS-Net | {r['mae']['mean']:.3f} ({r['mae']['std']:.3f}) | {r['sgs']['mean']:.3f} ({r['sgs']['std']:.3f}) |", ""]
+    if "ops" in results:
+        lines += ["### Operation ablation (F@.75 / F_n@.75, mean over seeds)", "",
+                  "| method | initial | split only | merge only | delete/add only |", "|---|---|---|---|---|"]
+        methods = list(next(iter(results["ops"].values())))
+        for m in methods:
+            init = results["ops"]["split"][m]["initial"]
+            cells = [f"{_pct(init['F@.75'])} / {_pct(init['Fn@.75'])}"]
+            for label in ("split", "merge", "delete/add"):
+                r = results["ops"][label][m]["rice"]
+                cells.append(f"{_pct(r['F@.75']['mean'])} / {_pct(r['Fn@.75']['mean'])}")
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optional[str] = None,
+                    methods: Sequence[str] = DEFAULT_METHODS, seeds: int = 5, limit: Optional[int] = None,
+                    device: str = "auto", params: Optional[RefineParams] = None,
+                    ablation_method: str = "uoisnet3d") -> dict[str, Any]:
+    from .refiner import Refiner
+
+    refiner = Refiner.load(weights, device=device)
+    frames = load_frames(data, fmt, limit)
+    if not frames:
+        raise FileNotFoundError(f"no labelled frames under {data}")
+    params = params or RefineParams()
+    seed_list = list(range(seeds))
+    t0 = time.time()
+    out: dict[str, Any] = {"data": str(data), "format": fmt, "frames": len(frames), "seeds": seed_list,
+                           "model_version": refiner.version, "params": params.to_dict()}
+    if "sota" in names:
+        out["sota"] = run_sota(refiner, frames, methods, seed_list, params)
+    if "ablation" in names:
+        out["ablation"] = run_ablation(refiner, frames, ablation_method, seed_list, params)
+    if "ranking" in names:
+        out["ranking"] = run_ranking(refiner, frames, ablation_method, seed_list, params)
+    if "ops" in names:
+        out["ops"] = run_ops(refiner, frames, [m for m in methods if m != "classical"], seed_list[:2], params)
+    out["wall_s"] = time.time() - t0
+    return out

@@ -1,0 +1,318 @@
+"""A classical initial instance segmenter: table-plane foreground + discontinuity-aware components.
+
+RICE refines an initial segmentation; this module makes one from an RGB-D
+frame alone (no learned model), so real frames can be refined end to end.
+It is deliberately simple and under-segments touching objects that no depth or
+surface cue separates; RICE's Split operation is there to fix that.
+
+Algorithm (``segment``), all vectorised (numpy, OpenCV, scipy.ndimage):
+
+1. **Foreground.** The organized cloud's supporting plane is fitted by RANSAC
+   and the foreground is what stands ``min_height``–``max_height`` above it
+   and over its extent (``geometry.fit_table_plane`` / ``foreground_mask``),
+   unless the caller passes ``foreground``. No plane → no objects (all 0).
+2. **Holes.** Invalid-depth pixels that form holes inside the foreground
+   (connected invalid regions that touch only foreground pixels, not the
+   table or the image border) join the region to segment. Every invalid pixel
+   gets the depth and 3-D point of its nearest valid pixel
+   (``distance_transform_edt(..., return_indices=True)``), so a hole is never
+   a boundary by itself: it separates only where the filled depth jumps,
+   i.e. where the valid pixels on its two sides differ in depth.
+3. **Depth discontinuities.** A pixel is a boundary when the depth range
+   (max − min) of its 3×3 neighbourhood exceeds ``depth_jump`` × its nearest
+   depth (relative: 0.02 is 2 cm at 1 m, ~10× the sensor's noise there, and
+   more than neighbouring pixels of a surface at 75° to the ray differ at
+   f ≈ 500–1000 px). The 3×3 range rather than a single neighbour difference
+   catches edges that the sensor smears over two pixels.
+4. **Concave creases.** The filled cloud is smoothed with a
+   ``smooth_px``×``smooth_px`` box filter; normals are the cross product of its
+   Sobel derivatives along rows and columns, oriented towards the camera
+   (valid where at least half the box held measured depth). For every pixel
+   the normals and points ``crease_offset`` px to either side (horizontally and
+   vertically) are compared: the pixel is a boundary when the angle between
+   the two normals exceeds ``normal_angle_deg`` *and* the surface folds
+   concavely between them, (p₂ − p₁)·(n₂ − n₁) < 0 (normals converge, as in a
+   valley; diverging normals are a convex edge of one object, e.g. the corner
+   of a box, and are not cut). Touching objects meet in concave creases.
+5. **Components.** 4-connected components of the region minus all boundary
+   pixels (``cv2.connectedComponentsWithStats``); those of at least
+   ``min_size`` px are kept as objects.
+6. **Re-assignment.** Boundary pixels, hole pixels and the pixels of small
+   components go to the nearest kept component (Euclidean, in the image) of
+   the same connected piece of the region, so the boundary bands of steps 3–4
+   do not eat into objects and small fragments merge into their neighbour. A
+   connected piece of the region with no kept component (an object the cues
+   cut into fragments) becomes one object if it has ``min_size`` px; smaller
+   ones are dropped.
+
+Ids are 1..N in raster order of first appearance (``relabel_sequential``).
+The pixel parameters (``smooth_px``, ``crease_offset``, ``min_size``) suit
+640×480 views of a table from 0.5–1.5 m; scale them with the image for other
+resolutions. About 0.1–0.2 s per 640×480 frame on one CPU core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from . import io
+from .geometry import fit_table_plane, foreground_mask, valid_mask
+from .types import Frame, InputError, relabel_sequential
+
+__all__ = ["segment", "overlay", "register"]
+
+
+# --------------------------------------------------------------------------- region and holes
+def _foreground(frame: Frame, xyz: np.ndarray, valid: np.ndarray, foreground: Optional[np.ndarray],
+                min_height: float, max_height: float, seed: int) -> np.ndarray:
+    """bool H×W: the caller's foreground, or the objects above the fitted table plane."""
+    if foreground is not None:
+        fg = np.asarray(foreground)
+        if fg.ndim == 3 and fg.shape[2] == 1:
+            fg = fg[..., 0]
+        if fg.shape != valid.shape:
+            raise InputError("foreground", f"expected a mask of shape {valid.shape} to match rgb, got {fg.shape}")
+        return fg.astype(bool)
+    plane = fit_table_plane(xyz, valid, seed=seed)
+    if plane is None:
+        return np.zeros(valid.shape, dtype=bool)
+    return foreground_mask(xyz, plane, min_height=min_height, max_height=max_height, valid=valid)
+
+
+def _inner_holes(core: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """bool H×W: invalid-depth regions whose every 4-neighbour outside them is in ``core``.
+
+    ``core``: bool H×W foreground with valid depth; ``valid``: bool H×W valid depth.
+    A hole touching the image border or a valid non-foreground pixel is not inner.
+    """
+    invalid = ~valid
+    n, comp = cv2.connectedComponents(invalid.astype(np.uint8), connectivity=4)
+    if n <= 1:
+        return np.zeros_like(valid)
+    outside = valid & ~core
+    # invalid pixels next to a valid background pixel disqualify their hole
+    near_out = cv2.dilate(outside.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))) > 0
+    bad = np.zeros(n, dtype=bool)
+    bad[np.unique(comp[invalid & near_out])] = True
+    border = np.concatenate([comp[0], comp[-1], comp[:, 0], comp[:, -1]])
+    bad[border] = True
+    near_core = cv2.dilate(core.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))) > 0
+    touches = np.zeros(n, dtype=bool)
+    touches[np.unique(comp[invalid & near_core])] = True
+    good = touches & ~bad
+    good[0] = False
+    return good[comp] & invalid
+
+
+# --------------------------------------------------------------------------- cues
+def _fill_nearest(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """float32 h×w×3: ``xyz`` with every invalid pixel given its nearest valid pixel's point."""
+    if valid.all():
+        return xyz
+    _, (ri, ci) = ndimage.distance_transform_edt(~valid, return_distances=True, return_indices=True)
+    return xyz[ri, ci]
+
+
+def _depth_edges(z: np.ndarray, depth_jump: float) -> np.ndarray:
+    """bool h×w: pixels whose 3×3 depth range exceeds ``depth_jump`` × the nearest depth (z > 0 float32)."""
+    k = np.ones((3, 3), np.uint8)
+    zmax = cv2.dilate(z, k, borderType=cv2.BORDER_REPLICATE)
+    zmin = cv2.erode(z, k, borderType=cv2.BORDER_REPLICATE)
+    return (zmax - zmin) > np.float32(depth_jump) * zmin
+
+
+def _normals(xyz_f: np.ndarray, valid: np.ndarray, smooth_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points h×w×3, unit normals h×w×3 towards the camera, bool h×w ok) of a filled float32 cloud."""
+    k = max(int(smooth_px), 1)
+    pts = cv2.blur(xyz_f, (k, k), borderType=cv2.BORDER_REPLICATE)
+    du = cv2.Sobel(pts, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    dv = cv2.Sobel(pts, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    n = np.cross(du, dv)
+    norm = np.linalg.norm(n, axis=2)
+    support = cv2.blur(valid.astype(np.float32), (k, k), borderType=cv2.BORDER_REPLICATE)
+    ok = (norm > 1e-12) & (support >= 0.5)
+    n /= np.maximum(norm, 1e-12)[..., None]
+    flip = np.einsum("ijk,ijk->ij", n, pts) > 0  # towards the camera: n·p < 0
+    n[flip] *= -1.0
+    return pts, n, ok
+
+
+def _crease_edges(pts: np.ndarray, n: np.ndarray, ok: np.ndarray, offset: int, angle_deg: float) -> np.ndarray:
+    """bool h×w: pixels between two samples ``offset`` px apart (rows or columns) that fold concavely by > angle."""
+    h, w = ok.shape
+    out = np.zeros((h, w), dtype=bool)
+    r = max(int(offset), 1)
+    cos_t = np.float32(np.cos(np.deg2rad(angle_deg)))
+    for axis in (0, 1):
+        if (h, w)[axis] <= 2 * r:
+            continue
+        a = slice(None, -2 * r)  # the sample before the pixel
+        b = slice(2 * r, None)   # the sample after it
+        sa = (a, slice(None)) if axis == 0 else (slice(None), a)
+        sb = (b, slice(None)) if axis == 0 else (slice(None), b)
+        n1, n2 = n[sa], n[sb]
+        cos = np.einsum("ijk,ijk->ij", n1, n2)
+        concave = np.einsum("ijk,ijk->ij", pts[sb] - pts[sa], n2 - n1) < 0
+        cut = ok[sa] & ok[sb] & (cos < cos_t) & concave
+        mid = (slice(r, h - r), slice(None)) if axis == 0 else (slice(None), slice(r, w - r))
+        out[mid] |= cut
+    return out
+
+
+# --------------------------------------------------------------------------- components
+def _components(region: np.ndarray, boundary: np.ndarray, min_size: int) -> np.ndarray:
+    """int32 h×w object ids (0 none) of ``region`` cut at ``boundary`` (bool h×w), re-assigned as in step 6."""
+    seeds = region & ~boundary
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(seeds.astype(np.uint8), connectivity=4)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_size
+    keep[0] = False
+    lut = np.zeros(n, dtype=np.int32)
+    lut[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
+    labels = lut[comp]
+    nb, blob, bstats, _ = cv2.connectedComponentsWithStats(region.astype(np.uint8), connectivity=8)
+    kept = labels > 0
+    if kept.any():
+        rest = region & ~kept
+        if rest.any():
+            _, (ri, ci) = ndimage.distance_transform_edt(~kept, return_distances=True, return_indices=True)
+            near = labels[ri, ci]
+            same_piece = blob == blob[ri, ci]
+            take = rest & same_piece
+            labels[take] = near[take]
+    # Pieces of the region without any kept component become one object each if large enough.
+    has = np.zeros(nb, dtype=bool)
+    has[np.unique(blob[kept])] = True
+    orphan = (~has) & (bstats[:, cv2.CC_STAT_AREA] >= min_size)
+    orphan[0] = False
+    if orphan.any():
+        ids = np.zeros(nb, dtype=np.int32)
+        ids[orphan] = labels.max() + np.arange(1, int(orphan.sum()) + 1, dtype=np.int32)
+        add = orphan[blob]
+        labels[add] = ids[blob[add]]
+    return labels
+
+
+def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: int = 250,
+            depth_jump: float = 0.02, normal_angle_deg: float = 30.0, smooth_px: int = 5,
+            crease_offset: int = 3, min_height: float = 0.01, max_height: float = 0.5,
+            seed: int = 0) -> np.ndarray:
+    """uint16 H×W initial instance labels of ``frame`` (ids 1..N, 0 background); see the module docstring.
+
+    ``foreground``: optional bool H×W mask of what may be an object (default: above
+    the fitted table plane, ``min_height``–``max_height`` metres). ``depth_jump`` is
+    relative to depth; ``normal_angle_deg`` the smallest concave crease that is cut;
+    ``min_size`` the smallest object in pixels; ``smooth_px`` and ``crease_offset``
+    the normal smoothing box and the crease sampling distance in pixels; ``seed`` the
+    plane fit's RANSAC seed.
+    """
+    if min_size < 1:
+        raise InputError("min_size", f"must be at least 1, got {min_size}")
+    if not (np.isfinite(depth_jump) and depth_jump > 0):
+        raise InputError("depth_jump", f"must be a positive fraction of depth, got {depth_jump}")
+    if not (np.isfinite(normal_angle_deg) and 0 < normal_angle_deg < 180):
+        raise InputError("normal_angle_deg", f"must be in (0, 180), got {normal_angle_deg}")
+    xyz = np.asarray(frame.point_cloud(), dtype=np.float32)
+    valid = valid_mask(xyz)
+    h, w = valid.shape
+    out = np.zeros((h, w), dtype=np.uint16)
+    fg = _foreground(frame, xyz, valid, foreground, min_height, max_height, seed)
+    core = fg & valid
+    if not core.any():
+        return out
+
+    # Work on the bounding box of the foreground, with a margin for the filters.
+    rows, cols = np.nonzero(core)
+    m = int(crease_offset) + int(smooth_px) + 3
+    r0, r1 = max(rows.min() - m, 0), min(rows.max() + m + 1, h)
+    c0, c1 = max(cols.min() - m, 0), min(cols.max() + m + 1, w)
+    win = (slice(r0, r1), slice(c0, c1))
+    xyz_c, valid_c, core_c, fg_c = xyz[win], valid[win], core[win], fg[win]
+    if not valid_c.any():
+        return out
+    region = core_c | _inner_holes(core_c, valid_c) | (fg_c & ~valid_c)
+
+    xyz_f = np.ascontiguousarray(_fill_nearest(xyz_c, valid_c))
+    boundary = _depth_edges(np.ascontiguousarray(xyz_f[..., 2]), depth_jump)
+    pts, nrm, ok = _normals(xyz_f, valid_c, smooth_px)
+    boundary |= _crease_edges(pts, nrm, ok, crease_offset, normal_angle_deg)
+
+    labels = _components(region, boundary, int(min_size))
+    out[win] = labels.astype(np.uint16)
+    return relabel_sequential(out)
+
+
+# --------------------------------------------------------------------------- visualisation
+def _palette(n: int) -> np.ndarray:
+    """uint8 (n+1)×3 RGB colours, well-spread hues (golden-ratio steps); entry 0 black."""
+    hue = (np.arange(n) * 0.618033988749895 % 1.0 * 180).astype(np.uint8)
+    hsv = np.stack([hue, np.full(n, 220, np.uint8), np.full(n, 255, np.uint8)], axis=1)
+    rgb = cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0] if n else np.zeros((0, 3), np.uint8)
+    return np.concatenate([np.zeros((1, 3), np.uint8), rgb], axis=0)
+
+
+def overlay(rgb: np.ndarray, labels: np.ndarray, alpha: float = 0.5) -> np.ndarray:
+    """uint8 H×W×3: ``rgb`` with each label id (uint16 H×W) blended in its colour and outlined in white."""
+    lab = np.asarray(labels)
+    pal = _palette(int(lab.max()) if lab.size else 0)
+    out = rgb.astype(np.float32)
+    fgm = lab > 0
+    out[fgm] = (1 - alpha) * out[fgm] + alpha * pal[lab[fgm]].astype(np.float32)
+    k = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    l32 = lab.astype(np.float32)
+    edge = (cv2.dilate(l32, k) != cv2.erode(l32, k)) & fgm
+    out[edge] = 255.0
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------- command line
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "segment", help="classical initial instance segmentation of one RGB-D frame (no model)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rgb", type=Path, required=True, metavar="RGB.png", help="colour image (PNG/JPEG)")
+    p.add_argument("--depth", type=Path, required=True, metavar="DEPTH.png",
+                   help="uint16 depth PNG (× --depth-scale metres) or float32 .npy in metres")
+    p.add_argument("--intrinsics", type=Path, required=True, metavar="K.json", help='JSON {"fx", "fy", "cx", "cy"}')
+    p.add_argument("--depth-scale", type=float, default=io.DEFAULT_DEPTH_SCALE, metavar="S",
+                   help=f"metres per depth PNG unit (default: {io.DEFAULT_DEPTH_SCALE})")
+    p.add_argument("--foreground", type=Path, default=None, metavar="MASK.png",
+                   help="optional foreground mask PNG (non-zero = may be an object); default: above the table plane")
+    p.add_argument("--out", type=Path, default=Path("labels.png"), metavar="labels.png",
+                   help="uint16 label PNG to write (default: labels.png)")
+    p.add_argument("--viz", type=Path, default=None, metavar="overlay.png", help="also write the RGB with the labels overlaid")
+    p.add_argument("--min-size", type=int, default=250, help="smallest object in pixels (default: 250)")
+    p.add_argument("--depth-jump", type=float, default=0.02, help="relative depth discontinuity (default: 0.02)")
+    p.add_argument("--normal-angle", type=float, default=30.0, metavar="DEG",
+                   help="smallest concave crease angle cut, degrees (default: 30)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
+        rgb = io.read_rgb(args.rgb)
+        depth = io.read_depth(args.depth, args.depth_scale)
+        frame = Frame(rgb=rgb, depth=depth, intrinsics=io.read_intrinsics(args.intrinsics))
+        fg = None
+        if args.foreground is not None:
+            fg = io.decode_mask(args.foreground.read_bytes() if args.foreground.is_file() else b"", "foreground")
+        t0 = time.perf_counter()
+        labels = segment(frame, foreground=fg, min_size=args.min_size, depth_jump=args.depth_jump,
+                         normal_angle_deg=args.normal_angle)
+        dt = time.perf_counter() - t0
+    except InputError as e:
+        print(f"rice segment: error: {e}", file=sys.stderr)
+        return 2
+    io.write_labels(args.out, labels)
+    if args.viz is not None:
+        io.write_rgb(args.viz, overlay(rgb, labels))
+    print(f"rice segment: {int(labels.max())} objects in {dt:.3f} s → {args.out}"
+          + (f", {args.viz}" if args.viz is not None else ""))
+    return 0

@@ -1,0 +1,37 @@
+"""What REST and gRPC share once a request is parsed: decode off the loop, deadline, pool."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Optional
+
+from rice_engine.types import RefineResult
+
+from .codecs import Blob, DecodedRequest, OptionsIn, decode_request
+from .config import Settings
+from .metrics import ServiceMetrics
+from .pool import WorkerPool, deadline_from
+
+
+class RefineCore:
+    def __init__(self, settings: Settings, pool: WorkerPool, metrics: ServiceMetrics):
+        self.settings = settings
+        self.pool = pool
+        self.metrics = metrics
+
+    async def decode(self, blobs: dict[str, Blob], options: OptionsIn, *, prefix: str,
+                     request_id: Optional[str] = None) -> DecodedRequest:
+        """Validate + decode in a worker thread (OpenCV releases the GIL); raises InvalidRequest."""
+        return await asyncio.to_thread(decode_request, blobs, options, self.settings, prefix=prefix,
+                                       request_id=request_id)
+
+    async def run(self, req: DecodedRequest, client_remaining_s: Optional[float] = None
+                  ) -> tuple[RefineResult, dict[str, float]]:
+        """Refine on the pool; returns the result and the service's own timings (seconds)."""
+        t0 = time.perf_counter()
+        timeout_s, notes = deadline_from(self.settings, req.params.deadline_ms, client_remaining_s)
+        req.notes.extend(notes)
+        out = await self.pool.refine(req.payload(), timeout_s=timeout_s, request_id=req.request_id)
+        return out.result, {"queue_wait": out.queue_wait_s, "worker": out.run_s,
+                            "service": time.perf_counter() - t0, "attempts": float(out.attempts)}

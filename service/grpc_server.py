@@ -1,0 +1,237 @@
+"""gRPC API (grpc.aio) on the API's event loop, in front of the same pool.
+
+``rice.v1.Refiner/Refine`` and ``/RefineStream``, plus ``grpc.health.v1``
+(SERVING only while the pool is ready; NOT_SERVING while loading, degraded
+or draining) and server reflection. Status codes mean what they say (see
+``service.errors``); errors carry trailing metadata ``retry-after-ms``,
+``rice-error-field`` and ``rice-error-type``. The client's gRPC deadline
+bounds the request: the engine is told the time left and returns its best
+graph so far, flagged ``partial``, rather than failing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import time
+from typing import AsyncIterator, Optional
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from ._proto.rice.v1 import refiner_pb2 as pb
+from ._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
+from .codecs import new_request_id
+from .config import Settings
+from .core import RefineCore
+from .errors import InvalidRequest, ServiceError
+from .logs import request_id_var
+from .metrics import ServiceMetrics
+from .pool import WorkerPool
+from .proto_codec import error_message, request_parts, response_message
+
+log = logging.getLogger("rice.grpc")
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Refiner"].full_name  # rice.v1.Refiner
+REFINE = f"/{SERVICE_NAME}/Refine"
+REFINE_STREAM = f"/{SERVICE_NAME}/RefineStream"
+
+
+def _trailers(err: ServiceError) -> tuple[tuple[str, str], ...]:
+    md = [("rice-error-type", err.slug)]
+    if err.retry_after_s is not None:
+        md.append(("retry-after-ms", str(int(err.retry_after_s * 1000))))
+    if err.field:
+        md.append(("rice-error-field", err.field))
+    return tuple(md)
+
+
+class RefinerServicer(pb_grpc.RefinerServicer):
+    def __init__(self, core: RefineCore, settings: Settings, metrics: ServiceMetrics):
+        self.core = core
+        self.settings = settings
+        self.metrics = metrics
+
+    async def _refine(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext,
+                      t0: float) -> pb.RefineResponse:
+        """One frame → response; raises ServiceError."""
+        size = request.ByteSize()
+        if size > self.settings.max_payload_bytes:
+            raise InvalidRequest("payload", f"message of {size} bytes over the server limit max_payload_bytes="
+                                            f"{self.settings.max_payload_bytes}", http_status=413)
+        rid = new_request_id(request.request_id or None)
+        request_id_var.set(rid)
+        blobs, options = request_parts(request)
+        req = await self.core.decode(blobs, options, prefix="", request_id=rid)
+        result, timings = await self.core.run(req, context.time_remaining())
+        timings["total"] = time.perf_counter() - t0
+        return await asyncio.to_thread(response_message, result, req, timings)
+
+    def _observe(self, route: str, status: str, t0: float, rid: Optional[str]) -> None:
+        dt = time.perf_counter() - t0
+        self.metrics.requests.labels("grpc", route, status).inc()
+        self.metrics.latency.labels("grpc", route).observe(dt)
+        log.info("grpc request", extra={"method": route, "status": status, "latency_ms": round(dt * 1000, 2),
+                                        "request_id": rid})
+
+    async def Refine(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext) -> pb.RefineResponse:
+        t0 = time.perf_counter()
+        token = request_id_var.set(request.request_id or None)
+        err: Optional[ServiceError] = None
+        status = "CANCELLED"
+        try:
+            resp = await self._refine(request, context, t0)
+            status = "OK"
+            return resp
+        except ServiceError as e:
+            err, status = e, e.grpc_code.name
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # noqa: BLE001
+            log.exception("unhandled error")
+            err, status = ServiceError("internal error; see the server log for the request id"), "INTERNAL"
+        finally:
+            self._observe(REFINE, status, t0, request_id_var.get())
+            request_id_var.reset(token)
+        context.set_trailing_metadata(_trailers(err))
+        await context.abort(err.grpc_code, err.message)
+
+    async def _one(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext) -> pb.RefineResponse:
+        t0 = time.perf_counter()
+        status = "CANCELLED"
+        rid = request.request_id or None
+        try:
+            resp = await self._refine(request, context, t0)
+            status = "OK"
+            return resp
+        except ServiceError as e:
+            status = e.grpc_code.name
+            return error_message(e, rid)
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # noqa: BLE001
+            log.exception("unhandled error")
+            status = "INTERNAL"
+            return error_message(ServiceError("internal error; see the server log for the request id"), rid)
+        finally:
+            self._observe(REFINE_STREAM, status, t0, request_id_var.get() or rid)
+
+    async def RefineStream(self, request_iterator: AsyncIterator[pb.RefineRequest],
+                           context: grpc.aio.ServicerContext) -> AsyncIterator[pb.RefineResponse]:
+        """Up to ``stream_window`` frames in flight; responses leave in the order the frames came."""
+        pending: asyncio.Queue = asyncio.Queue(maxsize=self.settings.stream_window)
+
+        async def read() -> None:
+            try:
+                async for req in request_iterator:
+                    await pending.put(asyncio.ensure_future(self._one(req, context)))
+            finally:
+                await pending.put(None)
+
+        reader = asyncio.ensure_future(read())
+        try:
+            while (task := await pending.get()) is not None:
+                yield await task
+            await reader
+        finally:
+            reader.cancel()
+            while not pending.empty():
+                t = pending.get_nowait()
+                if t is not None:
+                    t.cancel()
+
+
+class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
+    """Requires ``x-api-key`` (or ``authorization: Bearer``) metadata on rice.v1 calls; constant-time compare."""
+
+    def __init__(self, key: str, public_health: bool):
+        self.key = key.encode()
+        self.public_health = public_health
+
+    def _ok(self, details: grpc.HandlerCallDetails) -> bool:
+        method = details.method or ""
+        if self.public_health and (method.startswith("/grpc.health.") or method.startswith("/grpc.reflection.")):
+            return True
+        md = dict(details.invocation_metadata or ())
+        given = md.get("x-api-key")
+        if given is None and str(md.get("authorization", ""))[:7].lower() == "bearer ":
+            given = md["authorization"][7:].strip()
+        return isinstance(given, str) and hmac.compare_digest(given.encode(), self.key)
+
+    async def intercept_service(self, continuation, handler_call_details):
+        handler = await continuation(handler_call_details)
+        if handler is None or self._ok(handler_call_details):
+            return handler
+        msg = "missing or wrong API key (x-api-key metadata)"
+
+        async def deny_unary(request, context):
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, msg)
+
+        async def deny_stream(request_iterator, context):
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, msg)
+            yield  # pragma: no cover - makes this an async generator
+
+        kw = {"request_deserializer": handler.request_deserializer,
+              "response_serializer": handler.response_serializer}
+        if handler.request_streaming and handler.response_streaming:
+            return grpc.stream_stream_rpc_method_handler(deny_stream, **kw)
+        if handler.request_streaming:
+            return grpc.stream_unary_rpc_method_handler(deny_unary, **kw)
+        if handler.response_streaming:
+            return grpc.unary_stream_rpc_method_handler(deny_stream, **kw)
+        return grpc.unary_unary_rpc_method_handler(deny_unary, **kw)
+
+
+class GrpcServer:
+    """The grpc.aio server, its health servicer, and readiness updates from the pool."""
+
+    def __init__(self, settings: Settings, pool: WorkerPool, metrics: ServiceMetrics):
+        self.settings = settings
+        self.pool = pool
+        limit = 2 * settings.max_payload_bytes + (1 << 20)
+        options = [("grpc.max_receive_message_length", limit),
+                   ("grpc.max_send_message_length", max(limit, 4 * settings.max_payload_bytes)),
+                   ("grpc.so_reuseport", 0)]
+        if settings.grpc_max_connection_age_s:
+            options += [("grpc.max_connection_age_ms", int(settings.grpc_max_connection_age_s * 1000)),
+                        ("grpc.max_connection_age_grace_ms", int(settings.grpc_max_connection_age_grace_s * 1000))]
+        interceptors = [ApiKeyInterceptor(settings.api_key, settings.public_probes)] if settings.api_key else []
+        self.server = grpc.aio.server(options=options, interceptors=interceptors)
+        pb_grpc.add_RefinerServicer_to_server(RefinerServicer(RefineCore(settings, pool, metrics), settings, metrics),
+                                              self.server)
+        self.health = health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
+        self.port: Optional[int] = None
+        self._serving: Optional[bool] = None
+
+    def bind(self, host: str, port: int) -> int:
+        addr = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        if self.settings.tls_cert_file and self.settings.tls_key_file:
+            with open(self.settings.tls_key_file, "rb") as k, open(self.settings.tls_cert_file, "rb") as c:
+                creds = grpc.ssl_server_credentials([(k.read(), c.read())])
+            self.port = self.server.add_secure_port(addr, creds)
+        else:
+            self.port = self.server.add_insecure_port(addr)
+        if not self.port:
+            raise OSError(f"gRPC could not bind {addr}")
+        return self.port
+
+    async def start(self) -> None:
+        await self.server.start()
+        await self.update_health()
+
+    async def update_health(self) -> None:
+        serving = self.pool.ready
+        if serving == self._serving:
+            return
+        self._serving = serving
+        status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
+        for name in ("", SERVICE_NAME):
+            await self.health.set(name, status)
+
+    async def stop(self, grace_s: float) -> None:
+        await self.health.enter_graceful_shutdown()
+        await self.server.stop(grace_s)
