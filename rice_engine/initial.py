@@ -302,7 +302,9 @@ def _run(args: argparse.Namespace) -> int:
         frame = Frame(rgb=rgb, depth=depth, intrinsics=io.read_intrinsics(args.intrinsics))
         fg = None
         if args.foreground is not None:
-            fg = io.decode_mask(args.foreground.read_bytes() if args.foreground.is_file() else b"", "foreground")
+            if not args.foreground.is_file():
+                raise InputError("foreground", f"no such file: {args.foreground}")
+            fg = io.decode_mask(args.foreground.read_bytes(), "foreground")
         t0 = time.perf_counter()
         labels = segment(frame, foreground=fg, min_size=args.min_size, depth_jump=args.depth_jump,
                          normal_angle_deg=args.normal_angle)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Callable, Iterable
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Histogram, disable_created_metrics
 from prometheus_client.core import GaugeMetricFamily
 
 if TYPE_CHECKING:
@@ -64,6 +64,7 @@ class _PoolCollector:
 
 class ServiceMetrics:
     def __init__(self) -> None:
+        disable_created_metrics()  # no *_created series: they double the output and nobody graphs them
         r = self.registry = CollectorRegistry()
         self.pool: "WorkerPool | None" = None
         self.requests = Counter("rice_requests_total", "requests answered, by API, route and status",

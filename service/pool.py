@@ -127,7 +127,7 @@ class WorkerPool:
         self._loop: Optional[asyncio.AbstractEventLoop] = None
         self._monitor_task: Optional[asyncio.Task] = None
         self._run_ewma = 0.0
-        self._last_ready = False
+        self._last_ready: tuple = (False, 0, False)
         self.counters = collections.Counter()  # accepted, answered, ok, partial, errors by kind, ...
 
     # ------------------------------------------------------------------ lifecycle
@@ -264,11 +264,13 @@ class WorkerPool:
         return self._loop.time() if self._loop else time.monotonic()
 
     def _notify(self) -> None:
-        r = self.ready
-        if r != self._last_ready:
-            self._last_ready = r
-            log.info("readiness changed", extra={"ready": r, "ready_workers": self.ready_count,
-                                                 "queue_depth": len(self._queue)})
+        key = (self.ready, self.ready_count, self._draining)
+        if key != self._last_ready:
+            # worker or drain changes are news; flips caused by a momentarily full queue are not
+            level = logging.INFO if key[1:] != self._last_ready[1:] else logging.DEBUG
+            self._last_ready = key
+            log.log(level, "readiness changed", extra={"ready": key[0], "ready_workers": key[1],
+                                                       "draining": key[2], "queue_depth": len(self._queue)})
         if self.on_change:
             try:
                 self.on_change()

@@ -23,7 +23,7 @@ def _preview(args: argparse.Namespace) -> int:
     from .perturb import PROFILES
     from .preview import write_contact_sheet
 
-    if args.profile not in PROFILES:
+    if args.profile not in PROFILES and args.profile != "all":
         print(f"unknown profile {args.profile!r}; choose from {sorted(PROFILES)}", file=sys.stderr)
         return 2
     out = write_contact_sheet(Path(args.dir), Path(args.out), frames=args.frames, profile=args.profile,
@@ -57,7 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("dir", help="a frame folder or a folder of frames")
     v.add_argument("--out", required=True, help="sheet image (.png or .jpg)")
     v.add_argument("--frames", type=int, default=4)
-    v.add_argument("--profile", default="uoisnet3d", help="initial-segmentation profile (rice_engine.data.perturb)")
+    v.add_argument("--profile", default="uoisnet3d", help="initial-segmentation profile (rice_engine.data.perturb), or 'all' to compare them")
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--cell-width", type=int, default=320)
     v.set_defaults(func=_preview)

@@ -83,11 +83,11 @@ class PerturbConfig:
 
 PROFILES: dict[str, PerturbConfig] = {
     "clean": PerturbConfig(),
-    "uoisnet3d": PerturbConfig(merge_rate=0.3, max_group=3, edge_split_rate=0.04, split_rate=0.02, miss_rate=0.03,
+    "uoisnet3d": PerturbConfig(merge_rate=0.22, max_group=3, edge_split_rate=0.04, split_rate=0.02, miss_rate=0.03,
                                bleed_rate=0.1, fragment_rate=0.02, false_positives=0.3),
     "ucn": PerturbConfig(fragment_rate=0.3, merge_rate=0.15, max_group=3, bleed_rate=0.05, miss_rate=0.02,
                          false_positives=0.2),
-    "maskrcnn": PerturbConfig(merge_rate=0.3, max_group=3, miss_rate=0.12, false_positives=1.5, bleed_rate=0.2,
+    "maskrcnn": PerturbConfig(merge_rate=0.22, max_group=3, miss_rate=0.12, false_positives=1.5, bleed_rate=0.2,
                               split_rate=0.03),
     "pointgroup": PerturbConfig(merge_rate=0.5, max_group=6, miss_rate=0.12, bleed_rate=0.1, false_positives=0.5,
                                 edge_split_rate=0.02),
@@ -222,8 +222,8 @@ def bleed_objects(labels: np.ndarray, rate: float, rng: np.random.Generator, px:
             continue
         if rng.random() < 0.5:
             a, b = b, a
-        ma, mb = out == a, out == b
-        if not ma.any() or not mb.any():
+        ma, mb = labels == a, out == b  # grow from the original mask, into what b still holds
+        if not mb.any():
             continue
         sl = _bbox(ma | mb, 1, labels.shape)
         k = int(rng.integers(px[0], px[1] + 1))

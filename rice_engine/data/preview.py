@@ -38,12 +38,13 @@ def colour_labels(labels: np.ndarray, rgb: Optional[np.ndarray] = None, seed: in
 
 
 def colour_depth(depth: np.ndarray) -> np.ndarray:
-    """float32 metres H×W → uint8 RGB (turbo, near = red... far = blue, 2–98 % range); invalid black."""
+    """float32 metres H×W → uint8 RGB (turbo: near red, far blue; 1–85 % range, so the scene not the
+    room sets the contrast); invalid black."""
     ok = np.isfinite(depth) & (depth > 0)
     out = np.zeros(depth.shape + (3,), np.uint8)
     if not ok.any():
         return out
-    lo, hi = np.percentile(depth[ok], [2, 98])
+    lo, hi = np.percentile(depth[ok], [1, 85])
     t = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
     cm = cv2.applyColorMap(((1 - t) * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
     out[ok] = cv2.cvtColor(cm, cv2.COLOR_BGR2RGB)[ok]
@@ -68,36 +69,54 @@ def pick_frames(root: Path, n: int) -> list[Path]:
     return [frames[i] for i in idx]
 
 
-def contact_sheet(frames: Sequence[Path], profile: str = "uoisnet3d", seed: int = 0, cell_width: int = 320) -> np.ndarray:
-    """uint8 RGB image: one row per frame folder, four captioned columns."""
-    rows = []
-    for k, folder in enumerate(frames):
-        frame, gt, _ = read_frame(folder)
-        if gt is None:
-            gt = np.zeros(frame.rgb.shape[:2], np.uint16)
-        init = simulate_initial(gt, profile, seed=seed + k, depth=frame.depth, rgb=frame.rgb)
-        h, w = frame.rgb.shape[:2]
-        ch = int(round(h * cell_width / w))
-        cells = []
-        name = f"{folder.parent.name}/{folder.name}"
-        for img, cap, interp in (
-            (frame.rgb, f"{name}", cv2.INTER_AREA),
-            (colour_depth(frame.depth), f"depth {np.nanmin(np.where(frame.depth > 0, frame.depth, np.nan)):.2f}-"
-                                        f"{np.nanmax(frame.depth):.2f} m", cv2.INTER_NEAREST),
-            (colour_labels(gt, frame.rgb), f"ground truth: {len(np.unique(gt)) - (gt == 0).any()} objects", cv2.INTER_NEAREST),
-            (colour_labels(init, frame.rgb), f"initial ({profile}): {int(init.max())} segments", cv2.INTER_NEAREST),
-        ):
-            cells.append(_caption(cv2.resize(img, (cell_width, ch), interpolation=interp), cap))
-        rows.append(np.concatenate(cells, axis=1))
+def _row(folder: Path, profiles: Sequence[str], seed: int, cell_width: int, with_depth: bool) -> np.ndarray:
+    frame, gt, _ = read_frame(folder)
+    if gt is None:
+        gt = np.zeros(frame.rgb.shape[:2], np.uint16)
+    h, w = frame.rgb.shape[:2]
+    ch = int(round(h * cell_width / w))
+    n_gt = len(np.unique(gt)) - int((gt == 0).any())
+    items = [(frame.rgb, f"{folder.parent.name}/{folder.name}", cv2.INTER_AREA)]
+    if with_depth:
+        valid = frame.depth[frame.depth > 0]
+        rng_txt = f"{valid.min():.2f}-{valid.max():.2f} m" if valid.size else "no valid depth"
+        items.append((colour_depth(frame.depth), f"depth {rng_txt}", cv2.INTER_NEAREST))
+    items.append((colour_labels(gt, frame.rgb), f"ground truth: {n_gt} objects", cv2.INTER_NEAREST))
+    for prof in profiles:
+        init = simulate_initial(gt, prof, seed=seed, depth=frame.depth, rgb=frame.rgb)
+        items.append((colour_labels(init, frame.rgb), f"{prof}: {int(init.max())} segments", cv2.INTER_NEAREST))
+    cells = [_caption(cv2.resize(img, (cell_width, ch), interpolation=interp), cap) for img, cap, interp in items]
+    return np.concatenate(cells, axis=1)
+
+
+def _stack(rows: list[np.ndarray]) -> np.ndarray:
     width = max(r.shape[1] for r in rows)
-    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows]
-    return np.concatenate(rows, axis=0)
+    return np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
+
+
+def contact_sheet(frames: Sequence[Path], profile: str = "uoisnet3d", seed: int = 0, cell_width: int = 320) -> np.ndarray:
+    """uint8 RGB image, a row per frame folder: RGB | depth | ground truth | simulated initial (``profile``)."""
+    return _stack([_row(f, [profile], seed + k, cell_width, True) for k, f in enumerate(frames)])
+
+
+def profile_sheet(frames: Sequence[Path], profiles: Sequence[str], seed: int = 0, cell_width: int = 240) -> np.ndarray:
+    """uint8 RGB image, a row per frame folder: RGB | ground truth | one column per profile."""
+    return _stack([_row(f, list(profiles), seed + k, cell_width, False) for k, f in enumerate(frames)])
 
 
 def write_contact_sheet(root: Path, out: Path, frames: int = 4, profile: str = "uoisnet3d", seed: int = 0,
                         cell_width: int = 320) -> Path:
-    """Pick frames under ``root``, draw the sheet and write it (PNG or JPEG by suffix)."""
-    sheet = contact_sheet(pick_frames(Path(root), frames), profile, seed, cell_width)
+    """Pick frames under ``root``, draw the sheet and write it (PNG or JPEG by suffix).
+
+    ``profile="all"`` draws ``profile_sheet`` with every profile but ``clean`` instead.
+    """
+    from .perturb import PROFILES
+
+    picked = pick_frames(Path(root), frames)
+    if profile == "all":
+        sheet = profile_sheet(picked, [p for p in PROFILES if p != "clean"], seed, cell_width)
+    else:
+        sheet = contact_sheet(picked, profile, seed, cell_width)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     io.write_rgb(out, sheet)

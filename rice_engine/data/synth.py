@@ -368,9 +368,8 @@ OBJECT_TEXTURES = {"stripes": _tex_stripes, "checker": _tex_checker, "blotches":
                    "label": _tex_label, "noise": _tex_noise, "photo": _tex_photo}
 OBJECT_TEXTURE_WEIGHTS = {"stripes": 0.12, "checker": 0.06, "blotches": 0.12, "label": 0.35, "noise": 0.15, "photo": 0.2}
 SURFACE_TEXTURES = {"wood": _tex_wood, "plain": _tex_plain, "surface_photo": _tex_surface_photo, "noise": _tex_noise,
-                    "checker": _tex_checker, "blotches": _tex_blotches}
-SURFACE_TEXTURE_WEIGHTS = {"wood": 0.3, "plain": 0.35, "surface_photo": 0.2, "noise": 0.08, "checker": 0.03,
-                           "blotches": 0.04}
+                    "blotches": _tex_blotches}
+SURFACE_TEXTURE_WEIGHTS = {"wood": 0.3, "plain": 0.37, "surface_photo": 0.2, "noise": 0.08, "blotches": 0.05}
 
 
 def _choose(rng: np.random.Generator, weights: dict[str, float]) -> str:

@@ -91,8 +91,42 @@ class FrameSource:
                 xyz = noisy_point_cloud(frame.depth, frame.intrinsics, self.rng)
             else:
                 xyz = depth_to_xyz(frame.depth, frame.intrinsics)
-            return frame.rgb, xyz, labels
+            rgb = frame.rgb
+            if self.depth_noise:
+                from ..data.noise import jitter_rgb
+
+                xyz = depth_holes(xyz, self.rng)
+                if self.rng.random() < 0.5:
+                    rgb = jitter_rgb(rgb, self.rng)
+            return rgb, xyz, labels
         raise RuntimeError("no labelled frames found after 20 tries")
+
+
+def depth_holes(xyz: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Real depth sensors lose pixels at depth edges and in blobs; simulated depth does not.
+
+    With probability 0.7 drop a 1–3 px band along depth discontinuities (> 2 cm), then punch
+    0–4 random elliptical holes. Dropped points become 0 (invalid), as real missing depth.
+    """
+    import cv2
+
+    out = xyz.copy()
+    z = out[..., 2]
+    h, w = z.shape
+    drop = np.zeros((h, w), np.uint8)
+    if rng.random() < 0.7:
+        gy, gx = np.abs(np.diff(z, axis=0, append=z[-1:])), np.abs(np.diff(z, axis=1, append=z[:, -1:]))
+        edge = ((gy > 0.02) | (gx > 0.02)).astype(np.uint8)
+        r = int(rng.integers(1, 4))
+        edge = cv2.dilate(edge, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+        keep = rng.random((h, w)) < rng.uniform(0.3, 1.0)
+        drop |= (edge.astype(bool) & keep).astype(np.uint8)
+    for _ in range(int(rng.integers(0, 5))):
+        c = (int(rng.integers(w)), int(rng.integers(h)))
+        ax = (int(rng.integers(3, 25)), int(rng.integers(3, 25)))
+        cv2.ellipse(drop, c, ax, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+    out[drop.astype(bool)] = 0.0
+    return out
 
 
 # ------------------------------------------------------------------------------- stage 1 examples
