@@ -115,6 +115,7 @@ class FrameEncoder:
         self.hits = 0
         self.misses = 0
         self.net_time = 0.0
+        self.timers: dict[str, float] = {}  # seconds per named stage (split sampling, SGS-Net, ...)
         self.crops_encoded = 0
         t = time.perf_counter()
         with torch.inference_mode():
@@ -190,6 +191,9 @@ class FrameEncoder:
         items += [self.pair_item(g.masks[i], g.masks[j], False) for i, j in g.edges]
         items.append(self.bg_item(g))
         return items
+
+    def add_time(self, name: str, seconds: float) -> None:
+        self.timers[name] = self.timers.get(name, 0.0) + seconds
 
     def new_scope(self) -> Optional[dict]:
         """A scratch store for one graph in uncached mode (None in cached mode)."""

@@ -69,6 +69,8 @@ from .types import Frame, InputError, relabel_sequential
 
 __all__ = ["segment", "overlay", "register"]
 
+HOLE_CLOSE_PX = 7  # invalid gaps up to ~2× this wide inside an object's outline join it (step 2)
+
 
 # --------------------------------------------------------------------------- region and holes
 def _foreground(frame: Frame, xyz: np.ndarray, valid: np.ndarray, foreground: Optional[np.ndarray],
@@ -113,12 +115,19 @@ def _inner_holes(core: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- cues
-def _fill_nearest(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """float32 h×w×3: ``xyz`` with every invalid pixel given its nearest valid pixel's point."""
+def _fill_nearest(xyz: np.ndarray, valid: np.ndarray, core: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(float32 h×w×3 ``xyz`` with each invalid pixel given its nearest valid pixel's point,
+    bool h×w: that nearest valid pixel is in ``core``)."""
     if valid.all():
-        return xyz
+        return np.ascontiguousarray(xyz), core.copy()
     _, (ri, ci) = ndimage.distance_transform_edt(~valid, return_distances=True, return_indices=True)
-    return xyz[ri, ci]
+    return np.ascontiguousarray(xyz[ri, ci]), core[ri, ci]
+
+
+def _closing(mask: np.ndarray) -> np.ndarray:
+    """bool h×w: morphological closing of ``mask`` with a disk of radius ``HOLE_CLOSE_PX``."""
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * HOLE_CLOSE_PX + 1,) * 2)
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0
 
 
 def _depth_edges(z: np.ndarray, depth_jump: float) -> np.ndarray:
@@ -129,16 +138,22 @@ def _depth_edges(z: np.ndarray, depth_jump: float) -> np.ndarray:
     return (zmax - zmin) > np.float32(depth_jump) * zmin
 
 
-def _normals(xyz_f: np.ndarray, valid: np.ndarray, smooth_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(points h×w×3, unit normals h×w×3 towards the camera, bool h×w ok) of a filled float32 cloud."""
+def _normals(xyz: np.ndarray, weight: np.ndarray, smooth_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points h×w×3, unit normals h×w×3 towards the camera, bool h×w ok) of a float32 cloud.
+
+    The points are a normalized box average over the pixels where ``weight`` (bool h×w)
+    holds, so invalid depth and the pixels at depth edges do not blur into surfaces.
+    """
     k = max(int(smooth_px), 1)
-    pts = cv2.blur(xyz_f, (k, k), borderType=cv2.BORDER_REPLICATE)
+    wt = weight.astype(np.float32)
+    support = cv2.blur(wt, (k, k), borderType=cv2.BORDER_REPLICATE)
+    pts = cv2.blur(xyz * wt[..., None], (k, k), borderType=cv2.BORDER_REPLICATE)
+    pts /= np.maximum(support, 1e-6)[..., None]
     du = cv2.Sobel(pts, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
     dv = cv2.Sobel(pts, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
     n = np.cross(du, dv)
     norm = np.linalg.norm(n, axis=2)
-    support = cv2.blur(valid.astype(np.float32), (k, k), borderType=cv2.BORDER_REPLICATE)
-    ok = (norm > 1e-12) & (support >= 0.5)
+    ok = weight & (norm > 1e-12) & (support >= 0.5)
     n /= np.maximum(norm, 1e-12)[..., None]
     flip = np.einsum("ijk,ijk->ij", n, pts) > 0  # towards the camera: n·p < 0
     n[flip] *= -1.0
@@ -230,19 +245,21 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
 
     # Work on the bounding box of the foreground, with a margin for the filters.
     rows, cols = np.nonzero(core)
-    m = int(crease_offset) + int(smooth_px) + 3
+    m = int(crease_offset) + int(smooth_px) + HOLE_CLOSE_PX + 3
     r0, r1 = max(rows.min() - m, 0), min(rows.max() + m + 1, h)
     c0, c1 = max(cols.min() - m, 0), min(cols.max() + m + 1, w)
     win = (slice(r0, r1), slice(c0, c1))
     xyz_c, valid_c, core_c, fg_c = xyz[win], valid[win], core[win], fg[win]
     if not valid_c.any():
         return out
-    region = core_c | _inner_holes(core_c, valid_c) | (fg_c & ~valid_c)
+    xyz_f, from_core = _fill_nearest(xyz_c, valid_c, core_c)
+    region = core_c | (~valid_c & (_inner_holes(core_c, valid_c) | fg_c | (from_core & _closing(core_c))))
 
-    xyz_f = np.ascontiguousarray(_fill_nearest(xyz_c, valid_c))
-    boundary = _depth_edges(np.ascontiguousarray(xyz_f[..., 2]), depth_jump)
-    pts, nrm, ok = _normals(xyz_f, valid_c, smooth_px)
-    boundary |= _crease_edges(pts, nrm, ok, crease_offset, normal_angle_deg)
+    # Depth edges, widened by a pixel so that no normal below is computed across one.
+    edges = cv2.dilate(_depth_edges(np.ascontiguousarray(xyz_f[..., 2]), depth_jump).astype(np.uint8),
+                       np.ones((3, 3), np.uint8)) > 0
+    pts, nrm, ok = _normals(xyz_c, valid_c & ~edges, smooth_px)
+    boundary = edges | _crease_edges(pts, nrm, ok, crease_offset, normal_angle_deg)
 
     labels = _components(region, boundary, int(min_size))
     out[win] = labels.astype(np.uint16)

@@ -120,7 +120,8 @@ class Refiner:
         t = time.perf_counter()
         tree = build_tree(ctx, root, np.random.default_rng(params.seed), deadline)
         timings["tree"] = time.perf_counter() - t
-        timings["networks"] = enc.net_time
+        timings["encoder"] = enc.net_time  # Node Encoder streams + heads + SplitNet decoder, all crops
+        timings.update(enc.timers)
 
         t = time.perf_counter()
         best = tree.nodes[tree.best()]

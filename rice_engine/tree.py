@@ -71,12 +71,14 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
             dst += [b, a]
     dev = enc.device
     d = enc.cfg.sgs_dim
+    t = time.perf_counter()
     with torch.inference_mode():
         v = torch.stack(v_rows).to(dev)
         e = torch.stack(e_rows).to(dev) if e_rows else torch.zeros((0, d), device=dev)
         ei = torch.tensor([src, dst], dtype=torch.int64, device=dev).reshape(2, -1)
         ng = torch.tensor(node_graph, dtype=torch.int64, device=dev)
         s = torch.sigmoid(enc.nets.sgs(v, e, ei, ng, len(graphs))).cpu().numpy()
+    enc.add_time("sgsnet", time.perf_counter() - t)
     return [float(x) for x in s]
 
 

@@ -180,9 +180,12 @@ class WorkerPool:
             self._monitor_task.cancel()
         await self.drain(0)
         for w in self._workers.values():
-            if w.state != "dead":
-                w.state = "stopping"
-                w.out_q.put(("stop",))
+            if w.state == "dead":
+                continue
+            if w.state != "ready":  # busy with abandoned work, stalled, or still loading: no point waiting
+                w.proc.kill()
+            w.state = "stopping"
+            w.out_q.put(("stop",))
         end = time.monotonic() + timeout_s
         while any(w.proc.is_alive() for w in self._workers.values()) and time.monotonic() < end:
             await asyncio.sleep(0.05)

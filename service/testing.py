@@ -128,3 +128,41 @@ class StubRefiner:
                             score=0.5, stats=stats, timings={"total": elapsed}, partial=partial,
                             notes=["deadline reached; best graph so far"] if partial else [],
                             model_version=self.version)
+
+
+def synthetic_frame(height: int = 120, width: int = 160, n_objects: int = 4, seed: int = 0
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float, float, float]]:
+    """A small tabletop frame: (rgb uint8 H×W×3, depth float32 metres H×W, initial uint16 H×W, (fx, fy, cx, cy)).
+
+    A tilted table plane with ``n_objects`` boxes standing on it, each a flat
+    colour with noise; the initial segmentation splits the first box in two
+    and misses a strip of another, so a refiner has something to do.
+    """
+    rng = np.random.default_rng(seed)
+    f = 0.9 * width
+    intr = (f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    depth = (0.9 + 0.4 * (height - ys) / height).astype(np.float32)  # table, farther at the top
+    rgb = np.empty((height, width, 3), np.uint8)
+    rgb[:] = (150, 130, 110)
+    labels = np.zeros((height, width), np.uint16)
+    cells = max(1, int(np.ceil(np.sqrt(n_objects))))
+    ch, cw = height // cells, width // cells
+    for i in range(n_objects):
+        r, c = divmod(i, cells)
+        h = int(rng.integers(ch // 2, max(ch // 2 + 1, ch - 4)))
+        w = int(rng.integers(cw // 2, max(cw // 2 + 1, cw - 4)))
+        y0, x0 = r * ch + (ch - h) // 2, c * cw + (cw - w) // 2
+        sl = (slice(y0, y0 + h), slice(x0, x0 + w))
+        depth[sl] -= float(rng.uniform(0.05, 0.15))
+        rgb[sl] = rng.integers(30, 230, size=3, dtype=np.uint8)
+        labels[sl] = i + 1
+    rgb = np.clip(rgb.astype(np.int16) + rng.integers(-8, 9, size=rgb.shape), 0, 255).astype(np.uint8)
+    initial = labels.copy()
+    if n_objects >= 1:  # over-segment object 1
+        yy, xx = np.nonzero(labels == 1)
+        initial[(labels == 1) & (xs > xx.mean())] = n_objects + 1
+    if n_objects >= 2:  # under-cover object 2
+        yy, xx = np.nonzero(labels == 2)
+        initial[(labels == 2) & (ys > yy.max() - 3)] = 0
+    return rgb, depth.astype(np.float32), initial, intr

@@ -107,6 +107,7 @@ class SynthConfig:
     texture_prob: float = 0.6  # objects with a texture (the rest are plain colours)
     shadow_prob: float = 0.7
     blur_sigma: tuple[float, float] = (0.3, 0.9)  # px, soften the renderer's aliasing
+    exposure_target: tuple[float, float] = (190.0, 245.0)  # 95th-percentile luminance after auto-exposure
     settle_steps: int = 300
     kind_weights: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_KIND_WEIGHTS))
 
@@ -682,7 +683,7 @@ def sample_camera(pb: Any, cfg: SynthConfig, rng: np.random.Generator, scene: Sc
         view, wfc = look_at(pb, eye, target, roll)
         if len(centres) == 0 or dist >= cfg.cam_distance[1]:
             break
-        if inside(centres, wfc, 0.08).mean() >= 0.95 and inside(corners, wfc, 0.0).mean() >= 0.92:
+        if inside(centres, wfc, 0.08).mean() >= 0.97 and inside(corners, wfc, 0.02).mean() >= 0.95:
             break
         dist = min(dist * 1.05, cfg.cam_distance[1])
     info = {"eye": eye.tolist(), "target": target.tolist(), "distance": dist, "elevation_deg": math.degrees(el),
@@ -703,6 +704,11 @@ def render_view(pb: Any, cfg: SynthConfig, scene: Scene, view: list[float], rng:
     seg = np.asarray(seg, dtype=np.int64).reshape(h, w)
     depth = depth_buffer_to_z(np.asarray(dbuf).reshape(h, w), cfg.near, cfg.far)
     depth[seg < 0] = 0.0  # nothing rendered there
+    # auto-exposure, as a real camera: bright parts of the frame end up near the top of the range
+    luma = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+    gain = float(np.clip(rng.uniform(*cfg.exposure_target) / max(float(np.percentile(luma, 95)), 1.0), 0.8, 2.5))
+    if abs(gain - 1.0) > 1e-3:
+        rgb = np.clip(np.round(rgb.astype(np.float32) * gain), 0, 255).astype(np.uint8)
     sigma = float(rng.uniform(*cfg.blur_sigma))
     if sigma > 0:
         rgb = cv2.GaussianBlur(rgb, (0, 0), sigma)

@@ -9,15 +9,18 @@ from typing import Any
 
 @dataclass(frozen=True)
 class NetConfig:
-    crop: int = 64  # h = w of node crops (paper: 64)
+    # Sizes are chosen for CPU inference (``rice bench`` counts FLOPs): one crop through the three
+    # streams + SplitNet costs 118 MFLOPs here vs 502 M with crop 64 and twice these widths.
+    crop: int = 48  # h = w of node crops (paper: 64); a multiple of 16
     feat_channels: int = 32  # backbone adapter width: channels of the RGB-feature stream input
     # per stream: widths of block1, block2, block3 (two 3×3 convs each, then 2×2 max-pool) and the 7th conv
-    rgb_widths: tuple[int, int, int, int] = (16, 32, 64, 64)
-    xyz_widths: tuple[int, int, int, int] = (16, 32, 64, 64)
-    mask_widths: tuple[int, int, int, int] = (8, 16, 32, 32)
+    # (paper/reference: 32, 64, 128, 256 for RGB and XYZ; 8, 16, 32, 64 for the mask)
+    rgb_widths: tuple[int, int, int, int] = (16, 24, 48, 64)
+    xyz_widths: tuple[int, int, int, int] = (8, 16, 32, 32)
+    mask_widths: tuple[int, int, int, int] = (8, 8, 16, 16)
     stream_hidden: tuple[int, int] = (256, 128)  # stream MLP hidden sizes (paper: 1024, 512)
     embed: int = 128  # per-stream embedding (paper: 128)
-    decoder_widths: tuple[int, int, int] = (64, 32, 16)  # SplitNet decoder stages at 16, 32, 64 px
+    decoder_widths: tuple[int, int, int] = (32, 16, 8)  # SplitNet decoder stages at s/4, s/2, s (reference: 128, 64, 32)
     delete_hidden: tuple[int, int] = (256, 256)  # paper: 512, 512
     sgs_dim: int = 128
     sgs_layers: int = 4

@@ -9,6 +9,7 @@ content).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -93,8 +94,10 @@ class OpContext:
                 cached = self.split_cache[m.key]
             else:
                 e = store[it.key]
+                t = time.perf_counter()
                 prop = sample_split(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key))
                 pieces = upsample_pieces(prop.cut_labels, it.box, m, self.params.min_size) if prop is not None else None
+                enc.add_time("split_sampling", time.perf_counter() - t)
                 cached = (prop.score, pieces) if pieces else None
                 if enc.cache_enabled:
                     self.split_cache[m.key] = cached
@@ -128,8 +131,10 @@ class OpContext:
         v = torch.stack([store[it.key].delete for it in items[:-1]])
         v_bg = store[items[-1].key].delete[None]
         self.delete_calls += 1
+        t = time.perf_counter()
         with torch.inference_mode():
             p = torch.sigmoid(enc.nets.delete(v.to(enc.device), v_bg.to(enc.device))).cpu().numpy()
+        enc.add_time("deletenet", time.perf_counter() - t)
         return p.astype(np.float64)
 
     def delete_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:

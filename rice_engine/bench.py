@@ -1,0 +1,218 @@
+"""``rice bench``: engine latency per frame, per stage, cached vs uncached, and how cost scales.
+
+Prints tables and writes JSON. Not a timed test: run it on an idle machine.
+
+The reference case is the paper's: a 640×480 frame with 20 objects, K=3, B=3,
+budget 350 nodes / 1750 edges. Frames are procedural tabletop scenes (boxes and
+cylinders on a tilted table, touching in clusters) with a merge-heavy simulated
+initial segmentation, so the tree has real work to do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Optional
+
+import cv2
+import numpy as np
+
+from .types import Frame, Intrinsics, RefineParams
+
+STAGES = ("backbone", "foreground", "graph", "encoder", "split_sampling", "deletenet", "sgsnet", "uncertainty")
+
+
+def bench_scene(n_objects: int = 20, seed: int = 0, h: int = 480, w: int = 640) -> tuple[Frame, np.ndarray]:
+    """A procedural cluttered tabletop: (frame, ground-truth labels 1..n)."""
+    rng = np.random.default_rng(seed)
+    intr = Intrinsics.from_fov(w, h, 45.0)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    depth = 0.9 + 0.5 * (1 - yy / h) * 0.6  # a table receding upwards in the image
+    rgb = np.empty((h, w, 3), np.uint8)
+    rgb[:] = rng.integers(90, 160, 3)
+    rgb = np.clip(rgb + rng.normal(0, 6, rgb.shape), 0, 255).astype(np.uint8)
+    labels = np.zeros((h, w), np.uint16)
+    # object sizes shrink with the count so that n objects fit the table
+    side = np.sqrt(0.45 * h * w / max(n_objects, 1))
+    k = 0
+    tries = 0
+    while k < n_objects and tries < 50 * n_objects:
+        tries += 1
+        s = side * rng.uniform(0.6, 1.1)
+        ar = rng.uniform(0.6, 1.6)
+        bw, bh = int(max(8, s * ar ** 0.5)), int(max(8, s / ar ** 0.5))
+        if k and rng.random() < 0.7:  # touch an existing object
+            ys, xs = np.nonzero(labels)
+            j = int(rng.integers(len(ys)))
+            cy, cx = ys[j] + rng.integers(-bh, bh + 1) // 2, xs[j] + rng.integers(-bw, bw + 1) // 2
+        else:
+            cy, cx = rng.integers(bh, h - bh), rng.integers(bw, w - bw)
+        y0, x0 = int(np.clip(cy - bh // 2, 0, h - bh)), int(np.clip(cx - bw // 2, 0, w - bw))
+        region = labels[y0:y0 + bh, x0:x0 + bw]
+        shape = np.zeros((bh, bw), bool)
+        if rng.random() < 0.5:
+            shape[:] = True
+        else:
+            cv2.ellipse(shape.view(np.uint8), (bw // 2, bh // 2), (bw // 2, bh // 2), 0, 0, 360, 1, -1)
+        free = shape & (region == 0)
+        if free.sum() < 0.6 * shape.sum():
+            continue
+        k += 1
+        region[free] = k
+        colour = rng.integers(20, 235, 3)
+        rgb[y0:y0 + bh, x0:x0 + bw][free] = colour
+        dsub = depth[y0:y0 + bh, x0:x0 + bw]
+        dsub[free] -= rng.uniform(0.04, 0.15)
+    depth = depth.astype(np.float32)
+    return Frame(rgb, depth=depth, intrinsics=intr), labels
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def time_case(refiner, frame: Frame, initial: np.ndarray, params: RefineParams, repeats: int) -> dict[str, Any]:
+    refiner.refine(frame, initial, params=params)  # warm-up (allocations, kernel selection)
+    totals, stages, graphs, labels = [], {s: [] for s in STAGES}, [], None
+    res = None
+    for _ in range(repeats):
+        res = refiner.refine(frame, initial, params=params)
+        totals.append(res.timings["total"])
+        for s in STAGES:
+            stages[s].append(res.timings.get(s, 0.0))
+        graphs.append(res.stats.graphs)
+        labels = res.labels
+    assert res is not None
+    other = [t - sum(stages[s][i] for s in STAGES) for i, t in enumerate(totals)]
+    return {"p50": _pct(totals, 50), "p90": _pct(totals, 90),
+            "stages_p50": {**{s: _pct(v, 50) for s, v in stages.items()}, "bookkeeping": _pct(other, 50)},
+            "graphs": int(np.median(graphs)), "nodes": res.stats.nodes, "edges": res.stats.edges,
+            "crops_encoded": int(res.stats.cache_misses), "accepted": res.stats.accepted,
+            "labels": labels, "score": res.score}
+
+
+def count_flops(refiner, frame: Frame, crops: int) -> dict[str, float]:
+    """FLOPs of the backbone on the frame and of one crop through the encoder + SplitNet."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    nets = refiner.nets
+    s = nets.cfg.crop
+    with torch.inference_mode():
+        x = torch.from_numpy(np.ascontiguousarray(frame.rgb.transpose(2, 0, 1))).float()[None]
+        with FlopCounterMode(display=False) as fc:
+            nets.frame_features(x)
+        bb = fc.get_total_flops()
+        with FlopCounterMode(display=False) as fc:
+            nets.encode(torch.zeros(1, nets.cfg.feat_channels, s, s), torch.zeros(1, 3, s, s),
+                        torch.zeros(1, 1, s, s), need_split=True)
+        crop = fc.get_total_flops()
+        a = torch.randn(1024, 1024)
+        torch.mm(a, a)
+        t = time.perf_counter()
+        for _ in range(20):
+            torch.mm(a, a)
+        gemm = 20 * 2 * 1024 ** 3 / (time.perf_counter() - t)
+    total = bb + crops * crop
+    return {"backbone_flops": float(bb), "crop_flops": float(crop), "crops": crops, "total_flops": float(total),
+            "gemm_flops_per_s": float(gemm), "floor_s": float(total / gemm)}
+
+
+def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5, sweep: bool = True,
+              threads: Optional[int] = None, device: str = "cpu") -> dict[str, Any]:
+    from .data.perturb import simulate_initial
+    from .refiner import Refiner
+
+    refiner = Refiner.load(weights, device=device, threads=threads)
+    import torch
+
+    frame, gt = bench_scene(objects, 0)
+    initial = simulate_initial(gt, "uoisnet3d", seed=0)
+    ref = RefineParams()
+    out: dict[str, Any] = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
+                                       "torch": torch.__version__, "threads": torch.get_num_threads(),
+                                       "device": refiner.device},
+                           "model_version": refiner.version, "objects": objects,
+                           "initial_objects": int(len(np.unique(initial)) - 1)}
+    cached = time_case(refiner, frame, initial, ref, repeats)
+    uncached = time_case(refiner, frame, initial, replace(ref, cache=False), max(1, repeats // 2))
+    identical = bool(np.array_equal(cached.pop("labels"), uncached.pop("labels")))
+    out["reference"] = {"cached": cached, "uncached": uncached, "identical_labels": identical,
+                        "speedup": uncached["p50"] / cached["p50"]}
+    out["flops"] = count_flops(refiner, frame, cached["crops_encoded"])
+    out["flops"]["measured_s"] = cached["p50"]
+    out["flops"]["times_floor"] = cached["p50"] / out["flops"]["floor_s"]
+    if sweep:
+        rows = []
+        for n in (5, 10, 20, 40, 80):
+            f, g = bench_scene(n, n)
+            init = simulate_initial(g, "uoisnet3d", seed=n)
+            r = time_case(refiner, f, init, ref, max(1, repeats // 2))
+            r.pop("labels")
+            rows.append({"objects": n, **r})
+        out["sweep_objects"] = rows
+        brows = []
+        for nodes in (100, 350, 1000, 3000):
+            r = time_case(refiner, frame, initial, replace(ref, max_nodes=nodes, max_edges=5 * nodes,
+                                                             iterations=6, branch=3), max(1, repeats // 2))
+            r.pop("labels")
+            brows.append({"max_nodes": nodes, "max_edges": 5 * nodes, **r})
+        out["sweep_budget"] = brows
+        g = np.array([r["graphs"] for r in brows], float)
+        t = np.array([r["p50"] for r in brows], float)
+        ok = g > 1
+        if ok.sum() >= 2 and len(np.unique(g[ok])) >= 2:
+            out["graphs_exponent"] = float(np.polyfit(np.log(g[ok]), np.log(t[ok]), 1)[0])
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return out
+
+
+def format_report(r: dict[str, Any]) -> str:
+    ref = r["reference"]
+    lines = [f"engine benchmark — {r['machine']['platform']}, torch {r['machine']['torch']}, "
+             f"{r['machine']['threads']} threads, {r['machine']['device']}, weights {r['model_version']}",
+             f"reference case: 640×480, {r['objects']} objects ({r['initial_objects']} initial masks), K=3 B=3, 350/1750",
+             "", f"{'mode':<10}{'p50 s':>8}{'p90 s':>8}{'graphs':>8}{'crops':>7}  " + " ".join(f"{s[:10]:>10}" for s in STAGES + ('bookkeeping',))]
+    for mode in ("cached", "uncached"):
+        c = ref[mode]
+        lines.append(f"{mode:<10}{c['p50']:>8.3f}{c['p90']:>8.3f}{c['graphs']:>8}{c['crops_encoded']:>7}  "
+                     + " ".join(f"{c['stages_p50'][s]:>10.3f}" for s in STAGES + ("bookkeeping",)))
+    lines.append(f"cached is {ref['speedup']:.1f}× faster; identical labels: {ref['identical_labels']}")
+    f = r["flops"]
+    lines.append(f"FLOPs: backbone {f['backbone_flops'] / 1e9:.2f} G + {f['crops']} crops × {f['crop_flops'] / 1e6:.0f} M "
+                 f"= {f['total_flops'] / 1e9:.2f} G; at the measured GEMM rate {f['gemm_flops_per_s'] / 1e9:.0f} GFLOP/s "
+                 f"the floor is {f['floor_s']:.3f} s; measured {f['measured_s']:.3f} s = {f['times_floor']:.1f}× the floor")
+    if "sweep_objects" in r:
+        lines += ["", "objects   p50 s  graphs  crops"]
+        lines += [f"{x['objects']:>7}{x['p50']:>8.3f}{x['graphs']:>8}{x['crops_encoded']:>7}" for x in r["sweep_objects"]]
+        lines += ["", "max_nodes  p50 s  graphs  crops"]
+        lines += [f"{x['max_nodes']:>9}{x['p50']:>7.3f}{x['graphs']:>8}{x['crops_encoded']:>7}" for x in r["sweep_budget"]]
+        if "graphs_exponent" in r:
+            lines.append(f"time ∝ graphs^{r['graphs_exponent']:.2f} (log-log fit over the budget sweep)")
+    lines.append(f"peak RSS {r['peak_rss_mb']:.0f} MB")
+    return "\n".join(lines)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="engine latency benchmark (prints a table, writes JSON)")
+    p.add_argument("--weights", default=None)
+    p.add_argument("--objects", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--no-sweep", action="store_true", help="only the reference case")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda:0, auto")
+    p.add_argument("--json", type=Path, default=Path("bench_engine.json"))
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    r = run_bench(args.weights, args.objects, args.repeats, not args.no_sweep, args.threads, args.device)
+    print(format_report(r))
+    args.json.write_text(json.dumps(r, indent=1) + "\n")
+    print(f"wrote {args.json}")
+    return 0

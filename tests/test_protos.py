@@ -1,0 +1,72 @@
+"""The committed generated protobuf code matches protos/ (``make protos``), and the schema carries the contract."""
+
+from __future__ import annotations
+
+import filecmp
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from service import protogen
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_generated_code_is_fresh(tmp_path: Path) -> None:
+    pytest.importorskip("grpc_tools")
+    written = protogen.generate(tmp_path)
+    assert written, "protogen wrote nothing"
+    committed = protogen.DEFAULT_OUT
+    for fresh in written:
+        rel = fresh.relative_to(tmp_path)
+        old = committed / rel
+        assert old.is_file(), f"{rel} is generated but not committed; run `make protos`"
+        assert filecmp.cmp(fresh, old, shallow=False), f"{rel} is stale; run `make protos`"
+    generated = {p.relative_to(committed) for p in committed.rglob("*") if p.is_file() and p.suffix in (".py", ".pyi")}
+    assert generated == {p.relative_to(tmp_path) for p in written}, "stray files in service/_proto"
+
+
+def test_generated_code_imports_from_anywhere(tmp_path: Path) -> None:
+    """The grpc module imports its pb2 relatively: the package works from any working directory."""
+    code = ("from service._proto.rice.v1 import refiner_pb2, refiner_pb2_grpc; "
+            "print(refiner_pb2.DESCRIPTOR.services_by_name['Refiner'].full_name)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                         env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "rice.v1.Refiner"
+    text = (protogen.DEFAULT_OUT / "rice/v1/refiner_pb2_grpc.py").read_text()
+    assert "from rice.v1 import" not in text
+
+
+def test_schema_has_the_contract() -> None:
+    from service._proto.rice.v1 import refiner_pb2 as pb
+
+    svc = pb.DESCRIPTOR.services_by_name["Refiner"]
+    refine, stream = svc.methods_by_name["Refine"], svc.methods_by_name["RefineStream"]
+    assert not refine.client_streaming and not refine.server_streaming
+    assert stream.client_streaming and stream.server_streaming
+    req = pb.RefineRequest.DESCRIPTOR.fields_by_name
+    for name in ("request_id", "rgb", "depth", "xyz", "initial", "foreground", "intrinsics", "depth_scale", "tree",
+                 "budget", "seed", "outputs"):
+        assert name in req, name
+    assert set(pb.Image.Encoding.keys()) >= {"PNG", "JPEG", "RAW"}
+    assert {"dtype", "shape", "data", "encoding"} <= set(pb.Image.DESCRIPTOR.fields_by_name)
+    assert {"iterations", "branch", "perturbations", "threshold"} <= set(pb.TreeParams.DESCRIPTOR.fields_by_name)
+    assert {"max_nodes", "max_edges", "deadline_ms"} <= set(pb.Budget.DESCRIPTOR.fields_by_name)
+    resp = pb.RefineResponse.DESCRIPTOR.fields_by_name
+    for name in ("request_id", "labels", "uncertainty", "objects", "score", "stats", "timings", "partial",
+                 "model_version", "error"):
+        assert name in resp, name
+
+
+def test_round_trip_keeps_presence() -> None:
+    from service._proto.rice.v1 import refiner_pb2 as pb
+
+    msg = pb.RefineRequest(request_id="r1", seed=7)
+    msg.tree.iterations = 0  # explicit zero must survive (proto3 optional)
+    back = pb.RefineRequest.FromString(msg.SerializeToString())
+    assert back.HasField("seed") and back.seed == 7
+    assert back.tree.HasField("iterations") and back.tree.iterations == 0
+    assert not back.tree.HasField("branch")
