@@ -96,7 +96,9 @@ def crop_tensors(features: list[torch.Tensor], xyz: np.ndarray, items: Sequence[
         feat = torch.cat([feat, feat.new_zeros((pad,) + feat.shape[1:])])
         xyz_t = torch.cat([xyz_t, xyz_t.new_zeros((pad,) + xyz_t.shape[1:])])
         msk = torch.cat([msk, msk.new_zeros((pad,) + msk.shape[1:])])
-    return feat, xyz_t, msk
+    # One memory layout whatever the chunk: CPU GroupNorm reduces in a different order on
+    # channels-last input, which would break the cached/uncached bit-equality.
+    return feat.contiguous(), xyz_t.contiguous(), msk.contiguous()
 
 
 class FrameEncoder:

@@ -11,29 +11,36 @@ Algorithm (``segment``), all vectorised (numpy, OpenCV, scipy.ndimage):
    and the foreground is what stands ``min_height``–``max_height`` above it
    and over its extent (``geometry.fit_table_plane`` / ``foreground_mask``),
    unless the caller passes ``foreground``. No plane → no objects (all 0).
-2. **Holes.** Invalid-depth pixels that form holes inside the foreground
-   (connected invalid regions that touch only foreground pixels, not the
-   table or the image border) join the region to segment. Every invalid pixel
-   gets the depth and 3-D point of its nearest valid pixel
-   (``distance_transform_edt(..., return_indices=True)``), so a hole is never
-   a boundary by itself: it separates only where the filled depth jumps,
-   i.e. where the valid pixels on its two sides differ in depth.
-3. **Depth discontinuities.** A pixel is a boundary when the depth range
+2. **Holes.** Every invalid-depth pixel gets the depth and 3-D point of its
+   nearest valid pixel (``distance_transform_edt(..., return_indices=True)``).
+   Invalid pixels join the region to segment when they form a hole enclosed by
+   the foreground (an invalid connected region touching only foreground
+   pixels), or when their nearest valid pixel is foreground and they lie
+   inside the foreground's morphological closing (disk of radius
+   ``HOLE_CLOSE_PX`` = 7 px: a stripe of missing depth across an object, but
+   not the sensor's shadow beside its outline). A hole is never a boundary by
+   itself: it separates only where the filled depth jumps, i.e. where the valid
+   pixels on its two sides differ in depth.
+3. **Depth discontinuities.** A pixel is an edge when the depth range
    (max − min) of its 3×3 neighbourhood exceeds ``depth_jump`` × its nearest
    depth (relative: 0.02 is 2 cm at 1 m, ~10× the sensor's noise there, and
    more than neighbouring pixels of a surface at 75° to the ray differ at
    f ≈ 500–1000 px). The 3×3 range rather than a single neighbour difference
-   catches edges that the sensor smears over two pixels.
-4. **Concave creases.** The filled cloud is smoothed with a
-   ``smooth_px``×``smooth_px`` box filter; normals are the cross product of its
-   Sobel derivatives along rows and columns, oriented towards the camera
-   (valid where at least half the box held measured depth). For every pixel
-   the normals and points ``crease_offset`` px to either side (horizontally and
-   vertically) are compared: the pixel is a boundary when the angle between
-   the two normals exceeds ``normal_angle_deg`` *and* the surface folds
-   concavely between them, (p₂ − p₁)·(n₂ − n₁) < 0 (normals converge, as in a
-   valley; diverging normals are a convex edge of one object, e.g. the corner
-   of a box, and are not cut). Touching objects meet in concave creases.
+   catches edges that the sensor smears over two pixels. Edges are widened by
+   one pixel (a band of ~4 px across the step) and are boundaries.
+4. **Concave creases.** The cloud is smoothed by a normalized
+   ``smooth_px``×``smooth_px`` box filter over measured pixels off the depth
+   edges (so no surface is blurred across a step, which would fake a crease
+   and leave a gap between the crease and the step through which two objects
+   would stay connected); normals are the cross product of its Sobel
+   derivatives along rows and columns, oriented towards the camera (usable
+   where at least half the box was measured). For every pixel the normals and
+   points ``crease_offset`` px before and after it (along rows and along
+   columns) are compared: the pixel is a boundary when the angle between the
+   two normals exceeds ``normal_angle_deg`` *and* the surface folds concavely
+   between them, (p₂ − p₁)·(n₂ − n₁) < 0 (normals converge, as in a valley;
+   diverging normals are a convex edge of one object, e.g. the corner of a
+   box, and are not cut). Touching objects meet in concave creases.
 5. **Components.** 4-connected components of the region minus all boundary
    pixels (``cv2.connectedComponentsWithStats``); those of at least
    ``min_size`` px are kept as objects.
@@ -45,7 +52,7 @@ Algorithm (``segment``), all vectorised (numpy, OpenCV, scipy.ndimage):
    cut into fragments) becomes one object if it has ``min_size`` px; smaller
    ones are dropped.
 
-Ids are 1..N in raster order of first appearance (``relabel_sequential``).
+Ids are contiguous, 1..N (``relabel_sequential``); 0 is background.
 The pixel parameters (``smooth_px``, ``crease_offset``, ``min_size``) suit
 640×480 views of a table from 0.5–1.5 m; scale them with the image for other
 resolutions. About 0.1–0.2 s per 640×480 frame on one CPU core.
@@ -138,30 +145,35 @@ def _depth_edges(z: np.ndarray, depth_jump: float) -> np.ndarray:
     return (zmax - zmin) > np.float32(depth_jump) * zmin
 
 
-def _normals(xyz: np.ndarray, weight: np.ndarray, smooth_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(points h×w×3, unit normals h×w×3 towards the camera, bool h×w ok) of a float32 cloud.
+def _normals(xyz: np.ndarray, weight: np.ndarray, smooth_px: int) -> tuple[list, list, np.ndarray]:
+    """(points [X, Y, Z], unit normals [nx, ny, nz] towards the camera, bool ok), each plane float32 h×w.
 
-    The points are a normalized box average over the pixels where ``weight`` (bool h×w)
-    holds, so invalid depth and the pixels at depth edges do not blur into surfaces.
+    ``xyz``: float32 h×w×3. The points are a normalized box average over the pixels
+    where ``weight`` (bool h×w) holds, so invalid depth and the pixels at depth edges
+    do not blur into surfaces. Normals: cross product of the Sobel derivatives.
     """
     k = max(int(smooth_px), 1)
     wt = weight.astype(np.float32)
     support = cv2.blur(wt, (k, k), borderType=cv2.BORDER_REPLICATE)
-    pts = cv2.blur(xyz * wt[..., None], (k, k), borderType=cv2.BORDER_REPLICATE)
-    pts /= np.maximum(support, 1e-6)[..., None]
-    du = cv2.Sobel(pts, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    dv = cv2.Sobel(pts, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
-    n = np.cross(du, dv)
-    norm = np.linalg.norm(n, axis=2)
+    inv = 1.0 / np.maximum(support, np.float32(1e-6))
+    pts = [cv2.blur(xyz[..., c] * wt, (k, k), borderType=cv2.BORDER_REPLICATE) * inv for c in range(3)]
+    du = [cv2.Sobel(p, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE) for p in pts]
+    dv = [cv2.Sobel(p, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE) for p in pts]
+    n = [du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2], du[0] * dv[1] - du[1] * dv[0]]
+    norm = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
     ok = weight & (norm > 1e-12) & (support >= 0.5)
-    n /= np.maximum(norm, 1e-12)[..., None]
-    flip = np.einsum("ijk,ijk->ij", n, pts) > 0  # towards the camera: n·p < 0
-    n[flip] *= -1.0
-    return pts, n, ok
+    # unit length, oriented towards the camera (n·p < 0)
+    scale = np.where(n[0] * pts[0] + n[1] * pts[1] + n[2] * pts[2] > 0, -1.0, 1.0).astype(np.float32)
+    scale /= np.maximum(norm, np.float32(1e-12))
+    return pts, [c * scale for c in n], ok
 
 
-def _crease_edges(pts: np.ndarray, n: np.ndarray, ok: np.ndarray, offset: int, angle_deg: float) -> np.ndarray:
-    """bool h×w: pixels between two samples ``offset`` px apart (rows or columns) that fold concavely by > angle."""
+def _crease_edges(pts: list, n: list, ok: np.ndarray, offset: int, angle_deg: float) -> np.ndarray:
+    """bool h×w: pixels between two samples ``offset`` px before and after them (along rows, then
+    columns) whose normals differ by more than ``angle_deg`` and fold concavely, (p₂−p₁)·(n₂−n₁) < 0.
+
+    ``pts``, ``n``: the three float32 h×w planes of the points and unit normals.
+    """
     h, w = ok.shape
     out = np.zeros((h, w), dtype=bool)
     r = max(int(offset), 1)
@@ -169,14 +181,12 @@ def _crease_edges(pts: np.ndarray, n: np.ndarray, ok: np.ndarray, offset: int, a
     for axis in (0, 1):
         if (h, w)[axis] <= 2 * r:
             continue
-        a = slice(None, -2 * r)  # the sample before the pixel
-        b = slice(2 * r, None)   # the sample after it
-        sa = (a, slice(None)) if axis == 0 else (slice(None), a)
-        sb = (b, slice(None)) if axis == 0 else (slice(None), b)
-        n1, n2 = n[sa], n[sb]
-        cos = np.einsum("ijk,ijk->ij", n1, n2)
-        concave = np.einsum("ijk,ijk->ij", pts[sb] - pts[sa], n2 - n1) < 0
-        cut = ok[sa] & ok[sb] & (cos < cos_t) & concave
+        before, after = slice(None, -2 * r), slice(2 * r, None)
+        sa = (before, slice(None)) if axis == 0 else (slice(None), before)
+        sb = (after, slice(None)) if axis == 0 else (slice(None), after)
+        cos = n[0][sa] * n[0][sb] + n[1][sa] * n[1][sb] + n[2][sa] * n[2][sb]
+        fold = sum((pts[c][sb] - pts[c][sa]) * (n[c][sb] - n[c][sa]) for c in range(3))
+        cut = ok[sa] & ok[sb] & (cos < cos_t) & (fold < 0)
         mid = (slice(r, h - r), slice(None)) if axis == 0 else (slice(None), slice(r, w - r))
         out[mid] |= cut
     return out
@@ -304,7 +314,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="optional foreground mask PNG (non-zero = may be an object); default: above the table plane")
     p.add_argument("--out", type=Path, default=Path("labels.png"), metavar="labels.png",
                    help="uint16 label PNG to write (default: labels.png)")
-    p.add_argument("--viz", type=Path, default=None, metavar="overlay.png", help="also write the RGB with the labels overlaid")
+    p.add_argument("--viz", type=Path, default=None, metavar="overlay.png",
+                   help="also write the RGB with the labels overlaid")
     p.add_argument("--min-size", type=int, default=250, help="smallest object in pixels (default: 250)")
     p.add_argument("--depth-jump", type=float, default=0.02, help="relative depth discontinuity (default: 0.02)")
     p.add_argument("--normal-angle", type=float, default=30.0, metavar="DEG",

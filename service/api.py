@@ -27,6 +27,7 @@ from pydantic import BaseModel, Field
 from starlette.datastructures import Headers, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.formparsers import MultiPartException, MultiPartParser
+from starlette.requests import ClientDisconnect
 
 import rice_engine
 from rice_engine.types import RefineParams
@@ -348,6 +349,11 @@ def create_app(settings: Settings, pool: WorkerPool, metrics: ServiceMetrics) ->
     async def _validation_error(request: Request, exc: RequestValidationError):
         e = exc.errors()[0] if exc.errors() else {"loc": ("request",), "msg": "invalid"}
         return problem_response(InvalidRequest(".".join(str(x) for x in e["loc"]), e["msg"]), request)
+
+    @app.exception_handler(ClientDisconnect)
+    async def _gone(request: Request, exc: ClientDisconnect):
+        log.info("client went away while sending its request")
+        return Response(status_code=499)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):

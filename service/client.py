@@ -238,10 +238,14 @@ class RestClient:
     """``POST /v1/refine`` over HTTP (httpx)."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8080", *, api_key: Optional[str] = None,
-                 timeout_s: float = 120.0, verify: Union[bool, str] = True):
+                 timeout_s: float = 120.0, verify: Any = True):
         import httpx
 
         headers = {"X-API-Key": api_key} if api_key else {}
+        if isinstance(verify, str):  # a CA bundle / self-signed certificate file
+            import ssl
+
+            verify = ssl.create_default_context(cafile=verify)
         self.http = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout_s, verify=verify)
 
     def close(self) -> None:

@@ -408,9 +408,20 @@ def encode_outputs(result: RefineResult, outputs: tuple[str, ...], float_encodin
     return out
 
 
+def _plain(x: Any) -> Any:
+    """numpy scalars (and containers of them) → Python numbers, for JSON and protobuf."""
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
 def summary(result: RefineResult, req: DecodedRequest, extra_timings: dict[str, float]) -> dict[str, Any]:
     """The non-array part of a response, JSON-ready."""
-    s = result.summary()
+    s = _plain(result.summary())
     s["timings"] = {**{k: float(v) for k, v in result.timings.items()}, **extra_timings}
     s["notes"] = list(req.notes) + list(result.notes)
     s["request_id"] = req.request_id

@@ -22,7 +22,11 @@ class RefineCore:
 
     async def decode(self, blobs: dict[str, Blob], options: OptionsIn, *, prefix: str,
                      request_id: Optional[str] = None) -> DecodedRequest:
-        """Validate + decode in a worker thread (OpenCV releases the GIL); raises InvalidRequest."""
+        """Validate + decode in a worker thread (OpenCV releases the GIL); raises InvalidRequest.
+
+        A request the pool would refuse now (draining, no worker, queue full) is refused first.
+        """
+        self.pool.admit()
         return await asyncio.to_thread(decode_request, blobs, options, self.settings, prefix=prefix,
                                        request_id=request_id)
 

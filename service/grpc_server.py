@@ -120,20 +120,28 @@ class RefinerServicer(pb_grpc.RefinerServicer):
 
     async def RefineStream(self, request_iterator: AsyncIterator[pb.RefineRequest],
                            context: grpc.aio.ServicerContext) -> AsyncIterator[pb.RefineResponse]:
-        """Up to ``stream_window`` frames in flight; responses leave in the order the frames came."""
-        pending: asyncio.Queue = asyncio.Queue(maxsize=self.settings.stream_window)
+        """Up to ``stream_window`` frames in flight or awaiting their turn; responses leave in arrival order.
+
+        The window bounds what one stream holds (running, queued, or finished but waiting behind an
+        earlier frame); when it is full, no more frames are read and gRPC flow control holds the client.
+        """
+        window = asyncio.Semaphore(self.settings.stream_window)
+        pending: asyncio.Queue = asyncio.Queue()
 
         async def read() -> None:
             try:
                 async for req in request_iterator:
-                    await pending.put(asyncio.ensure_future(self._one(req, context)))
+                    await window.acquire()
+                    pending.put_nowait(asyncio.ensure_future(self._one(req, context)))
             finally:
-                await pending.put(None)
+                pending.put_nowait(None)
 
         reader = asyncio.ensure_future(read())
         try:
             while (task := await pending.get()) is not None:
-                yield await task
+                resp = await task
+                window.release()
+                yield resp
             await reader
         finally:
             reader.cancel()

@@ -6,14 +6,15 @@ queue_wait_seconds, inference_seconds, queue_depth, queue_capacity,
 workers{state}, workers_busy, workers_ready, worker_restarts_total{reason},
 worker_stalls_total{reason}, worker_rss_bytes{slot}, retries_total,
 cancelled_total, rejected_total{reason}, partial_results_total,
-tree_nodes, tree_edges, tree_graphs (histograms), objects_out (histogram).
+tree_nodes, tree_edges, tree_graphs (histograms), objects_out (histogram);
+plus the API process's ``process_*`` (resident memory, CPU, open fds).
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Callable, Iterable
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, disable_created_metrics
+from prometheus_client import CollectorRegistry, Counter, Histogram, ProcessCollector, disable_created_metrics
 from prometheus_client.core import GaugeMetricFamily
 
 if TYPE_CHECKING:
@@ -93,6 +94,7 @@ class ServiceMetrics:
         self.objects_out = Histogram("rice_objects_out", "objects in the refined segmentation",
                                      buckets=SIZE_BUCKETS, registry=r)
         r.register(_PoolCollector(lambda: self.pool))
+        ProcessCollector(registry=r)  # the API process's own process_resident_memory_bytes, cpu, fds
 
     def observe_result(self, result) -> None:
         """Record the tree size and partial flag of a RefineResult."""

@@ -292,6 +292,26 @@ class WorkerPool:
 
         Raises a :class:`ServiceError` subclass; cancelling the awaiting task cancels the request.
         """
+        self.admit()
+        now = self._now()
+        job = _Job(id=next(self._ids), request_id=request_id, payload=payload, deadline=now + timeout_s,
+                   timeout_s=timeout_s, future=self._loop.create_future(), enqueued=now)
+        self.counters["accepted"] += 1
+        self._queue.append(job)
+        self._dispatch()
+        self._notify()
+        try:
+            return await job.future
+        except asyncio.CancelledError:
+            self._cancel(job)
+            raise
+
+    def admit(self) -> None:
+        """Raise Draining / NoHealthyWorker / Overloaded if a request arriving now would be refused.
+
+        Cheap; the API calls it before decoding too, so an overloaded server spends no CPU on
+        requests it will refuse.
+        """
         if self._draining:
             self.metrics.rejected.labels("draining").inc()
             raise Draining("the server is shutting down and takes no new requests; retry on another replica",
@@ -308,23 +328,13 @@ class WorkerPool:
             raise Overloaded(f"queue full: {len(self._queue)} requests waiting (queue_size="
                              f"{self.settings.queue_size}), {self.busy_count} of {self.size} workers busy; "
                              f"retry after {hint:g} s", retry_after_s=hint)
-        now = self._now()
-        job = _Job(id=next(self._ids), request_id=request_id, payload=payload, deadline=now + timeout_s,
-                   timeout_s=timeout_s, future=self._loop.create_future(), enqueued=now)
-        self.counters["accepted"] += 1
-        self._queue.append(job)
-        self._dispatch()
-        self._notify()
-        try:
-            return await job.future
-        except asyncio.CancelledError:
-            self._cancel(job)
-            raise
 
     def _cancel(self, job: _Job) -> None:
         if job.cancelled:
             return
         job.cancelled = True
+        if job.future.done() and not job.future.cancelled():
+            return  # answered just before the cancellation arrived: already counted
         self.counters["cancelled"] += 1
         self.counters["answered"] += 1
         self.metrics.cancelled.inc()
@@ -497,7 +507,7 @@ class WorkerPool:
             pass
         code = w.proc.exitcode
         job, w.job = w.job, None
-        if was_stopping or self._closing:
+        if was_stopping or self._closing or self._draining:
             if job is not None:
                 self._fail(job, Draining("the server shut down before this request finished; retry on another "
                                          "replica", retry_after_s=self.settings.retry_after_s), "draining")

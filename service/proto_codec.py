@@ -82,9 +82,9 @@ def response_message(result: RefineResult, req: DecodedRequest, extra_timings: d
                             height=s["height"], num_objects=s["num_objects"])
     for name, e in enc.items():
         getattr(msg, name).CopyFrom(_image(e))
-    for o in result.objects:
-        msg.objects.add(id=int(o.id), area=int(o.area), bbox=[int(v) for v in o.bbox],
-                        confidence=float(o.confidence), op=str(o.op))
+    for o in s["objects"]:
+        msg.objects.add(id=int(o["id"]), area=int(o["area"]), bbox=[int(v) for v in o["bbox"]],
+                        confidence=float(o["confidence"]), op=str(o["op"]))
     for k, v in s["stats"].items():
         setattr(msg.stats, k, v)
     for k, v in s["timings"].items():

@@ -76,6 +76,7 @@ class RiceServer:
         config = uvicorn.Config(self.app, log_config=None, access_log=False, lifespan="off",
                                 timeout_graceful_shutdown=5, ssl_certfile=s.tls_cert_file, ssl_keyfile=s.tls_key_file,
                                 limit_concurrency=None, timeout_keep_alive=5)
+        logging.getLogger("uvicorn.access").disabled = True  # ObserveMiddleware logs each request, with its id
         self._uvicorn = _Uvicorn(config)
         self._uvicorn_task = asyncio.create_task(self._uvicorn.serve(sockets=[sock]), name="uvicorn")
         while not self._uvicorn.started:
@@ -165,7 +166,7 @@ class ThreadedServer:
         self._thread.join(10)
 
     def __enter__(self) -> "ThreadedServer":
-        return self.start()
+        return self if self.server is not None else self.start()
 
     def __exit__(self, *exc) -> None:
         self.stop()

@@ -86,7 +86,10 @@ class _Channel:
 
 def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -> None:
     """Entry point of a spawned worker process (``cfg``: engine, weights, threads, heartbeat_interval_s, log_level)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C reaches the whole group; the API process drains
+    # Ctrl+C, systemd and `timeout` signal the whole process group; the API process drains and then stops
+    # its workers itself. A worker whose API process is gone exits on the pipe's end-of-file.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _set_threads(int(cfg.get("threads", 1)))
     from .logs import setup_logging
 

@@ -145,26 +145,49 @@ def _tree(refiner, frame, gt, params, deadline=None):
     return build_tree(ctx, root, np.random.default_rng(params.seed), deadline), root
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_tree_invariants(refiner, scene, seed):
+@pytest.fixture
+def growing_tree(monkeypatch):
+    """Random networks rarely prefer a child to its parent. Add a deterministic, content-keyed
+    jitter to the real SGS-Net scores so that trees grow (the real scores are still computed
+    from the real encodings, so cache on/off equality is still tested bit for bit)."""
+    import hashlib
+
+    from rice_engine import tree as tree_mod
+
+    real = tree_mod.score_graphs
+
+    def jittered(ctx, graphs, scopes):
+        out = []
+        for g, s in zip(graphs, real(ctx, graphs, scopes)):
+            h = hashlib.blake2b(b"".join(sorted(g.keyset)) + bytes([ctx.params.seed % 256]), digest_size=4).digest()
+            out.append(0.5 * s + 0.5 * int.from_bytes(h, "little") / 2**32)
+        return out
+
+    monkeypatch.setattr(tree_mod, "score_graphs", jittered)
+
+
+def test_tree_invariants(refiner, scene, growing_tree):
     frame, gt = scene
-    p = RefineParams(seed=seed, threshold=0.0, iterations=3, branch=3, max_nodes=40, max_edges=200, **SMALL)
-    tree, root = _tree(refiner, frame, gt, p)
-    root_score = tree.nodes[0].score
-    assert tree.stats.accepted > 0, "random networks with threshold 0 should accept some children"
-    for i in tree.leaves():
-        assert tree.nodes[i].score >= root_score
-    for n in tree.nodes:
-        assert len(n.children) <= p.branch
-        assert n.depth <= p.iterations
-        if n.parent is not None:
-            assert n.score > tree.nodes[n.parent].score
-    assert sum(n.graph.num_nodes for n in tree.nodes) <= p.max_nodes
-    assert sum(n.graph.num_edges for n in tree.nodes) <= p.max_edges
-    assert tree.stats.graphs == len(tree.nodes)
+    accepted = 0
+    for seed in range(4):
+        p = RefineParams(seed=seed, threshold=0.0, iterations=3, branch=3, max_nodes=40, max_edges=200, **SMALL)
+        tree, root = _tree(refiner, frame, gt, p)
+        accepted += tree.stats.accepted
+        root_score = tree.nodes[0].score
+        for i in tree.leaves():
+            assert tree.nodes[i].score >= root_score
+        for n in tree.nodes:
+            assert len(n.children) <= p.branch
+            assert n.depth <= p.iterations
+            if n.parent is not None:
+                assert n.score > tree.nodes[n.parent].score
+        assert sum(n.graph.num_nodes for n in tree.nodes) <= p.max_nodes
+        assert sum(n.graph.num_edges for n in tree.nodes) <= p.max_edges
+        assert tree.stats.graphs == len(tree.nodes)
+    assert accepted > 0, "no tree grew: the invariants were only checked on roots"
 
 
-def test_budget_stops_the_search(refiner, scene):
+def test_budget_stops_the_search(refiner, scene, growing_tree):
     frame, gt = scene
     p = RefineParams(threshold=0.0, iterations=5, branch=3, max_nodes=12, **SMALL)
     tree, root = _tree(refiner, frame, gt, p)
@@ -172,15 +195,16 @@ def test_budget_stops_the_search(refiner, scene):
     assert len(tree.nodes) <= 3
 
 
-def test_cache_on_and_off_give_identical_results(refiner, scene):
+def test_cache_on_and_off_give_identical_results(refiner, scene, growing_tree):
     frame, gt = scene
     merged = gt.copy()
     merged[merged == 2] = 1
-    out = []
-    for cache in (True, False):
-        res = refiner.refine(frame, merged, params=RefineParams(seed=5, threshold=0.0, cache=cache, **SMALL))
-        out.append(res)
-    assert out[0].stats.accepted > 0
+    for seed in range(10):  # the first seed whose tree grows, so accepted children are compared
+        first = refiner.refine(frame, merged, params=RefineParams(seed=seed, threshold=0.0, **SMALL))
+        if first.stats.accepted >= 2:
+            break
+    assert first.stats.accepted >= 2
+    out = [first, refiner.refine(frame, merged, params=RefineParams(seed=seed, threshold=0.0, cache=False, **SMALL))]
     assert np.array_equal(out[0].labels, out[1].labels)
     assert np.array_equal(out[0].uncertainty, out[1].uncertainty)
     assert out[0].score == out[1].score
@@ -188,14 +212,14 @@ def test_cache_on_and_off_give_identical_results(refiner, scene):
     assert out[0].stats.cache_misses < out[1].stats.cache_misses
 
 
-def test_seed_reproducible_and_seeds_differ(refiner, scene):
+def test_seed_reproducible(refiner, scene, growing_tree):
     frame, gt = scene
     a = refiner.refine(frame, gt, params=RefineParams(seed=7, threshold=0.0, **SMALL))
     b = refiner.refine(frame, gt, params=RefineParams(seed=7, threshold=0.0, **SMALL))
     assert np.array_equal(a.labels, b.labels) and a.score == b.score
 
 
-def test_deadline_returns_partial_within_one_expansion(refiner, scene):
+def test_deadline_returns_partial_within_one_expansion(refiner, scene, growing_tree):
     frame, gt = scene
     t = {"now": 0.0}
     calls = {"n": 0}
@@ -226,7 +250,7 @@ def test_deadline_returns_partial_within_one_expansion(refiner, scene):
     assert time.perf_counter() - t0 < 5
 
 
-def test_result_contract(refiner, scene):
+def test_result_contract(refiner, scene, growing_tree):
     frame, gt = scene
     noisy = gt.copy()
     noisy[100:104, 10:14] = 9  # a 16-px speck under min_size

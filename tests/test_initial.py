@@ -280,7 +280,7 @@ def test_real_ycbv_frames_quality(ycbv_root):
     fn75 = float(np.mean([r["Fn@.75"] for r in rows]))
     summary = {v: {"pred": [p for p, _ in c], "gt": c[0][1]} for v, c in per_video.items()}
     print(f"\nYCB-Video: mean overlap_Fn {fn:.3f}, F@.75 {f75:.3f}, Fn@.75 {fn75:.3f}; objects {summary}")
-    # Measured with the defaults: overlap_Fn 0.386, F@.75 0.706, Fn@.75 0.343. Fn is held down by
+    # Measured with the defaults: overlap_Fn 0.385, F@.75 0.717, Fn@.75 0.346. Fn is held down by
     # real but unlabelled things (keyboard, monitor, cables, a raised board edge) that the
     # segmenter finds; F@.75 says how many labelled objects it gets right.
     assert fn > 0.3
