@@ -12,7 +12,7 @@ import logging
 import time
 import warnings
 from pathlib import Path
-from typing import Optional, Union
+from typing import Callable, Optional, Union
 
 import numpy as np
 import torch
@@ -81,7 +81,15 @@ class Refiner:
 
     # ------------------------------------------------------------------ refine
     def refine(self, frame: Frame, initial_labels: np.ndarray, foreground: Optional[np.ndarray] = None,
-               params: Optional[RefineParams] = None) -> RefineResult:
+               params: Optional[RefineParams] = None,
+               should_stop: Optional[Callable[[], bool]] = None) -> RefineResult:
+        """Refine ``initial_labels`` (integer H×W, 0 = background) of ``frame``.
+
+        ``foreground`` (bool H×W) feeds the Add operation; without it the table-plane
+        foreground is estimated from the point cloud. ``should_stop()`` is polled before every
+        expansion: when it returns True the search ends and the best graph so far is returned,
+        flagged partial (as when ``params.deadline_ms`` passes).
+        """
         t0 = time.perf_counter()
         params = (params or RefineParams()).validate()
         if not isinstance(frame, Frame):
@@ -118,13 +126,13 @@ class Refiner:
         timings["backbone"] = enc.backbone_time
         ctx = OpContext(enc, params, foreground)
         t = time.perf_counter()
-        tree = build_tree(ctx, root, np.random.default_rng(params.seed), deadline)
+        tree = build_tree(ctx, root, np.random.default_rng(params.seed), deadline, should_stop=should_stop)
         timings["tree"] = time.perf_counter() - t
         timings["encoder"] = enc.net_time  # Node Encoder streams + heads + SplitNet decoder, all crops
         timings.update(enc.timers)
 
         t = time.perf_counter()
-        best = tree.nodes[tree.best()]
+        best = tree.nodes[tree.best(params.use_sgs)]
         leaves = [tree.nodes[i].graph for i in tree.leaves()]
         contour_mean, uncertainty = contour_statistics(leaves)
         labels = np.zeros(hw, dtype=np.uint16)
@@ -136,7 +144,7 @@ class Refiner:
         timings["uncertainty"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
         if tree.partial:
-            notes.append("deadline reached: best graph found so far")
+            notes.append("stopped early (deadline or cancellation): best graph found so far")
         return RefineResult(labels=labels, uncertainty=uncertainty, contour_mean=contour_mean, objects=objects,
                             score=best.score, stats=tree.stats, timings=timings, partial=tree.partial,
                             notes=notes, model_version=self.version)

@@ -44,7 +44,10 @@ class SampleTree:
     def leaves(self) -> list[int]:
         return [i for i, n in enumerate(self.nodes) if not n.children]
 
-    def best(self) -> int:
+    def best(self, use_sgs: bool = True) -> int:
+        """Index of the highest-scoring graph; without SGS-Net (the ablation) the last graph drawn."""
+        if not use_sgs:
+            return len(self.nodes) - 1
         return int(max(range(len(self.nodes)), key=lambda i: (self.nodes[i].score, -i)))
 
 
@@ -83,8 +86,10 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
 
 
 def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
-               deadline: Optional[float] = None, clock: Callable[[], float] = time.perf_counter) -> SampleTree:
-    """Run the search. ``deadline`` is an absolute ``clock()`` time (None: no deadline)."""
+               deadline: Optional[float] = None, clock: Callable[[], float] = time.perf_counter,
+               should_stop: Optional[Callable[[], bool]] = None) -> SampleTree:
+    """Run the search. ``deadline`` is an absolute ``clock()`` time (None: no deadline);
+    ``should_stop()`` (e.g. "the client went away") is polled at the same points."""
     p: RefineParams = ctx.params
     enc = ctx.enc
     stats = TreeStats()
@@ -100,7 +105,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
         if stop:
             break
         for leaf_id in tree.leaves():
-            if deadline is not None and clock() >= deadline:
+            if (deadline is not None and clock() >= deadline) or (should_stop is not None and should_stop()):
                 tree.partial = True
                 stop = True
                 break
@@ -136,7 +141,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             if use_sgs:
                 scores = score_graphs(ctx, [c for _, c in children], [enc.new_scope() for _ in children])
             else:
-                scores = [leaf.score + 1.0] * len(children)  # ablation: keep all, deepest wins
+                scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
             for (op, child), s in zip(children, scores):
                 if use_sgs and not s > leaf.score:
                     stats.rejected += 1

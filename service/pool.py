@@ -379,7 +379,7 @@ class WorkerPool:
             w.job, w.state, w.last_used = job, "busy", now
             if job.attempts == 1:
                 self.metrics.queue_wait.observe(now - job.enqueued)
-            w.out_q.put(("job", job.id, {**job.payload, "params": params}))
+            w.out_q.put(("job", job.id, {**job.payload, "params": params, "request_id": job.request_id}))
 
     def _queued_too_long(self, job: _Job, now: float) -> DeadlineExceeded:
         return DeadlineExceeded(f"deadline of {job.timeout_s * 1000:.0f} ms passed after {(now - job.enqueued) * 1000:.0f}"
@@ -461,8 +461,12 @@ class WorkerPool:
 
     def _on_reply(self, w: _Worker, job_id: int, kind: str, info: dict[str, Any]) -> None:
         job = w.job
-        if job is None or job.id != job_id:
-            return  # a late reply to a request already answered (deadline, drain)
+        if job is None or job.id != job_id:  # a late reply to a request already answered (drain)
+            if w.job is None and w.state == "busy":
+                w.state = "ready"
+                self._dispatch()
+                self._notify()
+            return
         w.job = None
         if w.state == "busy":
             w.state = "ready"

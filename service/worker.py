@@ -166,7 +166,8 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
             reply = ("error", job_id, _describe_error(e))
             if reply[2]["kind"] == "oom":
                 _free_accelerator_memory()
-            log.warning("refine failed", extra={"job": job_id, "error": repr(e)})
+            log.warning("refine failed", extra={"job": job_id, "request_id": payload.get("request_id"),
+                                                "error": repr(e)})
         state["job"] = None
         with lock:
             cancelled.discard(job_id)

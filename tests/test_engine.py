@@ -322,3 +322,16 @@ def test_sgs_ablation_keeps_every_child(refiner, scene):
     tree, _ = _tree(refiner, frame, gt, p)
     assert tree.stats.rejected == 0
     assert max(n.depth for n in tree.nodes) == len(tree.nodes) - 1  # a chain
+
+
+def test_should_stop_cancels_the_search(refiner, scene, growing_tree):
+    frame, gt = scene
+    calls = []
+
+    def stop():
+        calls.append(1)
+        return len(calls) > 1  # let the first expansion run, then cancel
+
+    res = refiner.refine(frame, gt, params=RefineParams(threshold=0.0, **SMALL), should_stop=stop)
+    assert res.partial and res.stats.expansions <= 1 and len(calls) == 2
+    assert res.labels.max() >= 1  # still the best graph so far

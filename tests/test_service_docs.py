@@ -102,13 +102,14 @@ def test_rice_demo_and_client(server, tmp_path: Path) -> None:
     overlay = rio.read_rgb(tmp_path / "demo" / "rest_overlay.png")
     assert overlay.shape == (120, 3 * 160, 3)
     assert json.loads((tmp_path / "demo" / "grpc_result.json").read_text())["num_objects"] == 5
-    cli = subprocess.run([sys.executable, "-m", "service.cli", "client", "--grpc", server.grpc_target, "--frame",
-                          str(frame_dir), "--out", str(tmp_path / "cli"), "--iterations", "50"],
-                         capture_output=True, text=True, timeout=60, env=env(), cwd=REPO)
-    assert cli.returncode == 0, cli.stderr
-    summary = json.loads(cli.stdout.strip().splitlines()[-1])
-    assert summary["num_objects"] == 5 and any("tree.iterations clamped" in n for n in summary["notes"])
-    assert rio.read_labels(tmp_path / "cli" / "labels.png").shape == (120, 160)
+    for where in (["--grpc", server.grpc_target], ["--url", server.http_url, "--body", "protobuf"]):
+        cli = subprocess.run([sys.executable, "-m", "service.cli", "client", *where, "--frame", str(frame_dir),
+                              "--out", str(tmp_path / "cli"), "--iterations", "50"],
+                             capture_output=True, text=True, timeout=60, env=env(), cwd=REPO)
+        assert cli.returncode == 0, cli.stderr
+        summary = json.loads(cli.stdout.strip().splitlines()[-1])
+        assert summary["num_objects"] == 5 and any("tree.iterations clamped" in n for n in summary["notes"])
+        assert rio.read_labels(tmp_path / "cli" / "labels.png").shape == (120, 160)
 
 
 def test_rice_demo_without_the_bundled_frame_skips_cleanly(tmp_path: Path) -> None:

@@ -130,9 +130,8 @@ def depth_holes(xyz: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------- stage 1 examples
-def split_masks(gt: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> list[Mask]:
+def split_masks(gt: np.ndarray, init: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> list[Mask]:
     """Under-segmented and clean masks: merged touching GT pairs, simulated initial masks."""
-    from ..data.perturb import simulate_initial
     from ..ops.merge import touching_pairs
 
     gt_masks = masks_of(gt, 50)
@@ -143,8 +142,6 @@ def split_masks(gt: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> l
         a, b = pairs[k]
         if a in ids and b in ids:
             out.append(ids[a].union(ids[b]))
-    profile = SPLIT_PROFILES[int(rng.integers(len(SPLIT_PROFILES)))]
-    init = simulate_initial(gt, profile, rng=rng)
     pos, neg = [], []
     for m in masks_of(init, 100):
         lab, frac = majority_label(m, gt)
@@ -157,9 +154,9 @@ def split_masks(gt: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> l
     return [out[i] for i in order]
 
 
-def delete_masks(gt: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> tuple[list[Mask], list[float], SegGraph]:
+def delete_masks(gt: np.ndarray, init: np.ndarray, rng: np.random.Generator,
+                 cfg: TrainConfig) -> tuple[list[Mask], list[float], SegGraph]:
     """Objects (label 0) and false positives (label 1: mostly background), and the graph they form."""
-    from ..data.perturb import simulate_initial
 
     objs = masks_of(gt, 50)
     rng.shuffle(objs)
@@ -171,7 +168,6 @@ def delete_masks(gt: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> 
         if b is not None:
             fps.append(b)
             free = free & ~b.full(gt.shape)
-    init = simulate_initial(gt, "maskrcnn", rng=rng)
     for m in masks_of(init, 100):
         lab, frac = majority_label(m, gt)
         if lab == 0 and frac > 0.5 and len(fps) < cfg.max_delete_masks // 2:
@@ -261,8 +257,12 @@ class Trainer:
         n.train()
         n.backbone.modality_tuning = cfg.modality_tuning
         feats = n.frame_features(self._tensors(rgb))
-        sm = split_masks(gt, self.rng, cfg)
-        dm, dl, dg = delete_masks(gt, self.rng, cfg)
+        from ..data.perturb import simulate_initial
+
+        # one simulated initial segmentation per step feeds both heads (it is the costly part)
+        init = simulate_initial(gt, SPLIT_PROFILES[int(self.rng.integers(len(SPLIT_PROFILES)))], rng=self.rng)
+        sm = split_masks(gt, init, self.rng, cfg)
+        dm, dl, dg = delete_masks(gt, init, self.rng, cfg)
         items: list[Item] = [mask_item(m, None, s, self._padding(), True) for m in sm]
         items += [mask_item(m, None, s, self._padding(), False) for m in dm]
         items.append(bg_item(dg, None, s))
