@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Optional, Sequence, Union
+from typing import Callable, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -43,6 +43,15 @@ class Item:
     mask: np.ndarray  # float32 [s, s]
     level: int
     need_split: bool
+
+
+@dataclass(frozen=True)
+class Request:
+    """A lazily built ``Item``: crops are made only on a cache miss."""
+
+    key: object
+    need_split: bool
+    build: Callable[[], Item]
 
 
 def level_of(mask: Mask) -> int:
@@ -166,7 +175,7 @@ class FrameEncoder:
         self.crops_encoded += len(items)
         return out
 
-    def ensure(self, items: Sequence[Item], scratch: Optional[dict] = None) -> dict[object, Entry]:
+    def ensure(self, items: Sequence[Union[Item, Request]], scratch: Optional[dict] = None) -> dict[object, Entry]:
         """Entries for ``items``. Cached mode: look up / fill the frame cache. Uncached mode: encode
         every item into ``scratch`` (a per-graph dictionary), as if the graph were new."""
         store = self.entries if self.cache_enabled else (scratch if scratch is not None else {})
@@ -180,18 +189,20 @@ class FrameEncoder:
             if it.key in seen:
                 continue
             seen.add(it.key)
-            todo.append(it)
+            todo.append(it.build() if isinstance(it, Request) else it)
         self.misses += len(todo)
         for it, e in zip(todo, self._run(todo)):
             store[it.key] = e
         return store
 
     # ------------------------------------------------------------------ graph-level helpers
-    def graph_items(self, g: SegGraph, need_split: bool = False) -> list[Item]:
-        """Every item SGS-Net needs for graph ``g``: its masks, its edges' union masks, its background."""
-        items = [self.mask_item(m, need_split) for m in g.masks]
-        items += [self.pair_item(g.masks[i], g.masks[j], False) for i, j in g.edges]
-        items.append(self.bg_item(g))
+    def graph_items(self, g: SegGraph, need_split: bool = False) -> list[Request]:
+        """Every item SGS-Net needs for graph ``g``: its masks, its edges' union masks, its background
+        (as lazy requests: nothing is cropped for what the cache already holds)."""
+        items = [Request(m.key, need_split, lambda m=m: self.mask_item(m, need_split)) for m in g.masks]
+        items += [Request(self.pair_key(g.masks[i], g.masks[j]), False,
+                          lambda a=g.masks[i], b=g.masks[j]: self.pair_item(a, b, False)) for i, j in g.edges]
+        items.append(Request(self.bg_key(g), False, lambda: self.bg_item(g)))
         return items
 
     def add_time(self, name: str, seconds: float) -> None:
