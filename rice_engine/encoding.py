@@ -123,6 +123,7 @@ class FrameEncoder:
         self.valid = np.isfinite(self.xyz).all(axis=2) & (self.xyz[..., 2] > 0)
         self.xyz[~self.valid] = 0.0
         self.entries: dict[object, Entry] = {}
+        self._unions: dict[tuple[bytes, bytes], Mask] = {}
         self.hits = 0
         self.misses = 0
         self.net_time = 0.0
@@ -136,9 +137,17 @@ class FrameEncoder:
         self.offsets = nets.backbone.level_offsets(self.hw)
 
     # ------------------------------------------------------------------ keys and items
-    @staticmethod
-    def pair_key(a: Mask, b: Mask) -> tuple:
-        return ("pair",) + tuple(sorted((a.key, b.key)))
+    def union(self, a: Mask, b: Mask) -> Mask:
+        """The union mask of a pair, computed once per frame. Its content key is its cache key, so
+        an edge's union encoding is reused when a merge makes that union a node, and vice versa."""
+        k = (a.key, b.key) if a.key < b.key else (b.key, a.key)
+        u = self._unions.get(k)
+        if u is None:
+            u = self._unions[k] = a.union(b)
+        return u
+
+    def pair_key(self, a: Mask, b: Mask) -> bytes:
+        return self.union(a, b).key
 
     @staticmethod
     def bg_key(g: SegGraph) -> tuple:
@@ -148,7 +157,8 @@ class FrameEncoder:
         return mask_item(m, m.key, self.cfg.crop, self.cfg.padding, need_split)
 
     def pair_item(self, a: Mask, b: Mask, need_split: bool) -> Item:
-        return mask_item(a.union(b), self.pair_key(a, b), self.cfg.crop, self.cfg.padding, need_split)
+        u = self.union(a, b)
+        return mask_item(u, u.key, self.cfg.crop, self.cfg.padding, need_split)
 
     def bg_item(self, g: SegGraph) -> Item:
         return bg_item(g, self.bg_key(g), self.cfg.crop)

@@ -128,7 +128,8 @@ def run_ranking(refiner, frames, method, seeds, params) -> dict[str, Any]:
             enc = FrameEncoder(refiner.nets, frame.rgb, xyz, device=refiner._device)
             fg = refiner._estimate_foreground(xyz, np.isfinite(xyz).all(2) & (xyz[..., 2] > 0))
             ctx = OpContext(enc, replace(p0, seed=seed), fg)
-            tree = build_tree(ctx, SegGraph.from_labels(init, p0.min_size), np.random.default_rng(seed))
+            root = SegGraph.from_labels(init, p0.min_size, refiner.config.edge_distance)
+            tree = build_tree(ctx, root, np.random.default_rng(seed))
             graphs = [n.graph for n in tree.nodes]  # chain order: root, child, grandchild, ...
             bar.update(1)
             if len(graphs) < 2:

@@ -270,7 +270,10 @@ def _table_extent(xyz: np.ndarray, valid: np.ndarray, plane: Plane, threshold: f
     uv = (xyz[px[:, 1], px[:, 0]].astype(np.float64) @ basis).astype(np.float32)
     if len(uv) < 3:
         return None
-    hull = cv2.convexHull(uv.reshape(-1, 1, 2)).reshape(-1, 2).astype(np.float64)
+    hull = cv2.convexHull(uv.reshape(-1, 1, 2))
+    # A hull of contour pixels has hundreds of nearly collinear vertices; dropping those within
+    # 2 mm of the outline keeps it convex and makes the inside test (one pass per edge) cheap.
+    hull = cv2.approxPolyDP(hull, 0.002, True).reshape(-1, 2).astype(np.float64)
     return basis, hull
 
 

@@ -72,6 +72,7 @@ from scipy import ndimage
 
 from . import io
 from .geometry import fit_table_plane, foreground_mask, valid_mask
+from .viz import overlay  # noqa: F401  (re-exported: rice segment --viz)
 from .types import Frame, InputError, relabel_sequential
 
 __all__ = ["segment", "overlay", "register"]
@@ -274,29 +275,6 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
     labels = _components(region, boundary, int(min_size))
     out[win] = labels.astype(np.uint16)
     return relabel_sequential(out)
-
-
-# --------------------------------------------------------------------------- visualisation
-def _palette(n: int) -> np.ndarray:
-    """uint8 (n+1)×3 RGB colours, well-spread hues (golden-ratio steps); entry 0 black."""
-    hue = (np.arange(n) * 0.618033988749895 % 1.0 * 180).astype(np.uint8)
-    hsv = np.stack([hue, np.full(n, 220, np.uint8), np.full(n, 255, np.uint8)], axis=1)
-    rgb = cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0] if n else np.zeros((0, 3), np.uint8)
-    return np.concatenate([np.zeros((1, 3), np.uint8), rgb], axis=0)
-
-
-def overlay(rgb: np.ndarray, labels: np.ndarray, alpha: float = 0.5) -> np.ndarray:
-    """uint8 H×W×3: ``rgb`` with each label id (uint16 H×W) blended in its colour and outlined in white."""
-    lab = np.asarray(labels)
-    pal = _palette(int(lab.max()) if lab.size else 0)
-    out = rgb.astype(np.float32)
-    fgm = lab > 0
-    out[fgm] = (1 - alpha) * out[fgm] + alpha * pal[lab[fgm]].astype(np.float32)
-    k = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    l32 = lab.astype(np.float32)
-    edge = (cv2.dilate(l32, k) != cv2.erode(l32, k)) & fgm
-    out[edge] = 255.0
-    return np.clip(out, 0, 255).astype(np.uint8)
 
 
 # --------------------------------------------------------------------------- command line

@@ -99,7 +99,7 @@ class Refiner:
         if not initial.any():
             raise InputError("initial", "contains no objects (every pixel is 0)")
         if foreground is not None:
-            if not isinstance(foreground, np.ndarray) or foreground.shape[:2] != hw:
+            if not isinstance(foreground, np.ndarray) or foreground.ndim != 2 or foreground.shape != hw:
                 got = foreground.shape if isinstance(foreground, np.ndarray) else type(foreground).__name__
                 raise InputError("foreground", f"expected a bool array of shape {hw}, got {got}")
             foreground = np.asarray(foreground).reshape(hw).astype(bool)
@@ -119,8 +119,10 @@ class Refiner:
         root = SegGraph.from_labels(initial, params.min_size, self.config.edge_distance)
         timings["graph"] = time.perf_counter() - t
         notes: list[str] = []
-        if not root.masks:
-            notes.append(f"every initial mask is smaller than params.min_size={params.min_size} px")
+        n_in = int(len(np.unique(initial)) - 1)
+        if len(root.masks) < n_in:
+            notes.append(f"{n_in - len(root.masks)} of {n_in} initial masks are smaller than "
+                         f"params.min_size={params.min_size} px and were dropped")
 
         enc = FrameEncoder(self.nets, frame.rgb, xyz, device=self._device, cache=params.cache)
         timings["backbone"] = enc.backbone_time
@@ -153,7 +155,7 @@ class Refiner:
     def _estimate_foreground(xyz: np.ndarray, valid: np.ndarray) -> Optional[np.ndarray]:
         from .geometry import fit_table_plane, foreground_mask
 
-        plane = fit_table_plane(xyz, valid)
+        plane = fit_table_plane(xyz, valid, max_points=8000)  # refined on all points afterwards
         if plane is None:
             return None
         return foreground_mask(xyz, plane, valid=valid)

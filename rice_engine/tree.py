@@ -60,7 +60,7 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     dst: list[int] = []
     node_graph: list[int] = []
     for gi, (g, scope) in enumerate(zip(graphs, scopes)):
-        items = enc.graph_items(g)
+        items = enc.graph_items(g, need_split="split" in ctx.params.ops)  # nodes get their split map now
         store = enc.ensure(items, scope)
         base = len(v_rows)
         v_rows.append(store[enc.bg_key(g)].sgs)  # background node first
@@ -100,6 +100,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     ops = [o for o in p.ops if o != "add" or ctx.foreground is not None]
     stop = total_nodes > p.max_nodes or total_edges > p.max_edges
     stats.budget_exhausted = stop
+    rejected: set[frozenset] = set()  # keysets SGS-Net already turned down (not scored again)
 
     for _k in range(p.iterations):
         if stop:
@@ -130,7 +131,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
                         available.remove(op)
                 if child is None:
                     break
-                if child.keyset in seen:  # same as the parent or a sibling
+                if child.keyset in seen or child.keyset in rejected:  # parent, sibling, or known reject
                     stats.failed += 1
                     continue
                 seen.add(child.keyset)
@@ -145,6 +146,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             for (op, child), s in zip(children, scores):
                 if use_sgs and not s > leaf.score:
                     stats.rejected += 1
+                    rejected.add(child.keyset)
                     continue
                 if total_nodes + child.num_nodes > p.max_nodes or total_edges + child.num_edges > p.max_edges:
                     stop = True

@@ -183,7 +183,9 @@ def _dims(blob: Blob, name: str) -> Optional[tuple[int, int]]:
     k = blob.kind()
     if k in ("png", "jpeg"):
         wh = rio.image_size(bytes(blob.data))
-        return (wh[1], wh[0]) if wh else None
+        if wh is None:  # the decoder might still read it, but then its size would go unchecked
+            raise InvalidRequest(name, f"cannot read the image size from the {k.upper()} header")
+        return wh[1], wh[0]
     if k == "npy":
         shape, _, _ = _npy_header(bytes(blob.data[:1 << 16]), name)
         return (shape[0], shape[1]) if len(shape) >= 2 else None

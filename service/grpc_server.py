@@ -18,6 +18,7 @@ import time
 from typing import AsyncIterator, Optional
 
 import grpc
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -48,6 +49,35 @@ def _trailers(err: ServiceError) -> tuple[tuple[str, str], ...]:
     return tuple(md)
 
 
+class Undecodable:
+    """Stands in for a request message that did not parse, so the handler answers INVALID_ARGUMENT.
+
+    (With the generated deserializer grpc answers a truncated or corrupt message UNKNOWN, unlogged.)
+    """
+
+    request_id = ""
+
+    def __init__(self, error: str):
+        self.error = error
+
+
+def parse_request(data: bytes):
+    """``RefineRequest.FromString`` that never raises (see :class:`Undecodable`)."""
+    try:
+        return pb.RefineRequest.FromString(data)
+    except (DecodeError, ValueError, RuntimeError) as e:
+        return Undecodable(str(e) or type(e).__name__)
+
+
+def add_servicer(servicer: "RefinerServicer", server: grpc.aio.Server) -> None:
+    """Like the generated ``add_RefinerServicer_to_server``, with :func:`parse_request` as deserializer."""
+    kw = {"request_deserializer": parse_request, "response_serializer": pb.RefineResponse.SerializeToString}
+    handlers = {"Refine": grpc.unary_unary_rpc_method_handler(servicer.Refine, **kw),
+                "RefineStream": grpc.stream_stream_rpc_method_handler(servicer.RefineStream, **kw)}
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_registered_method_handlers(SERVICE_NAME, handlers)
+
+
 class RefinerServicer(pb_grpc.RefinerServicer):
     def __init__(self, core: RefineCore, settings: Settings, metrics: ServiceMetrics):
         self.core = core
@@ -57,6 +87,8 @@ class RefinerServicer(pb_grpc.RefinerServicer):
     async def _refine(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext,
                       t0: float) -> pb.RefineResponse:
         """One frame → response; raises ServiceError."""
+        if isinstance(request, Undecodable):
+            raise InvalidRequest("body", f"not a valid rice.v1.RefineRequest protobuf message ({request.error})")
         size = request.ByteSize()
         if size > self.settings.max_payload_bytes:
             raise InvalidRequest("payload", f"message of {size} bytes over the server limit max_payload_bytes="
@@ -207,8 +239,7 @@ class GrpcServer:
                         ("grpc.max_connection_age_grace_ms", int(settings.grpc_max_connection_age_grace_s * 1000))]
         interceptors = [ApiKeyInterceptor(settings.api_key, settings.public_probes)] if settings.api_key else []
         self.server = grpc.aio.server(options=options, interceptors=interceptors)
-        pb_grpc.add_RefinerServicer_to_server(RefinerServicer(RefineCore(settings, pool, metrics), settings, metrics),
-                                              self.server)
+        add_servicer(RefinerServicer(RefineCore(settings, pool, metrics), settings, metrics), self.server)
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)

@@ -248,6 +248,7 @@ class WorkerPool:
                 "slot": slot, "device": self._slots[slot], "state": state, "pid": w.pid if w else None,
                 "restarts": self._restarts[slot], "rss_bytes": w.rss if w else 0,
                 "busy_s": round(now - w.job.dispatched, 3) if w and w.job and w.job.dispatched else 0.0,
+                "request_id": w.job.request_id if w and w.job else None,
                 "heartbeat_age_s": round(now - w.last_hb, 3) if w and w.last_hb else None,
                 "version": w.info.get("version") if w else None,
                 "engine_device": w.info.get("device") if w else None,
@@ -545,6 +546,10 @@ class WorkerPool:
             log.warning("retrying a request whose worker died", extra={"request_id": job.request_id,
                                                                         "slot": w.slot, "why": why})
             self._queue.appendleft(job)
+        elif job.failures <= 1 and self._now() >= job.deadline:  # no time left for a retry
+            self._fail(job, DeadlineExceeded(f"the worker refining this request died ({why}) after its deadline of "
+                                             f"{job.timeout_s * 1000:.0f} ms had passed; no time left to retry"),
+                       "deadline")
         else:
             self._fail(job, WorkerFailed(f"the worker refining this request died ({why}) and so did the retry; "
                                          "the request was not completed", retry_after_s=self.retry_hint()),

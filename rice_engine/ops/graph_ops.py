@@ -123,6 +123,8 @@ class OpContext:
 
     # ----------------------------------------------------------------- delete / add
     def _delete_probs(self, masks: list[Mask], g: SegGraph, scope: Optional[dict]) -> np.ndarray:
+        """DeleteNet p(not an object) for ``masks`` against the background node of ``g`` (which, as in
+        training, must not contain the scored masks)."""
         enc = self.enc
         if not masks:
             return np.zeros(0)
@@ -151,7 +153,8 @@ class OpContext:
             self.add_cache[key] = cands
         if not cands:
             return Proposals("add", np.zeros(0))
-        return Proposals("add", 1.0 - self._delete_probs(cands, g, scope), list(cands))
+        with_cands = g.replace(list(g.masks) + list(cands))  # background without the candidates
+        return Proposals("add", 1.0 - self._delete_probs(cands, with_cands, scope), list(cands))
 
     def proposals(self, op: str, g: SegGraph, scope: Optional[dict]) -> Proposals:
         return getattr(self, f"{op}_proposals")(g, scope)

@@ -168,17 +168,22 @@ def delete_masks(gt: np.ndarray, init: np.ndarray, rng: np.random.Generator,
         if b is not None:
             fps.append(b)
             free = free & ~b.full(gt.shape)
+    keeps: list[Mask] = []
     for m in masks_of(init, 100):
         lab, frac = majority_label(m, gt)
         if lab == 0 and frac > 0.5 and len(fps) < cfg.max_delete_masks // 2:
             fps.append(m)
+        elif lab != 0 and frac > 0.5 and len(keeps) < cfg.max_delete_masks // 4:
+            keeps.append(m)  # imperfect but real objects: keep (not only perfect GT masks)
+    objs = objs[: cfg.max_delete_masks // 2 - len(keeps)] + keeps
+    # masks may overlap (simulated vs GT): paint later ones over earlier ones, keep what survives
     masks = objs + fps
     labels = [0.0] * len(objs) + [1.0] * len(fps)
     # the graph whose background node DeleteNet compares against: objects + blobs, disjoint
     canvas = np.zeros(gt.shape, np.uint16)
     for i, m in enumerate(masks, start=1):
         m.paint(canvas, i)
-    return masks, labels, SegGraph.from_labels(canvas, 1)
+    return masks, labels, SegGraph.from_labels(canvas, 1)  # its background: what no scored mask covers
 
 
 def balanced_bce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -260,7 +265,8 @@ class Trainer:
         from ..data.perturb import simulate_initial
 
         # one simulated initial segmentation per step feeds both heads (it is the costly part)
-        init = simulate_initial(gt, SPLIT_PROFILES[int(self.rng.integers(len(SPLIT_PROFILES)))], rng=self.rng)
+        init = simulate_initial(gt, SPLIT_PROFILES[int(self.rng.integers(len(SPLIT_PROFILES)))], rng=self.rng,
+                                depth=xyz[..., 2], rgb=rgb)
         sm = split_masks(gt, init, self.rng, cfg)
         dm, dl, dg = delete_masks(gt, init, self.rng, cfg)
         items: list[Item] = [mask_item(m, None, s, self._padding(), True) for m in sm]
@@ -310,22 +316,33 @@ class Trainer:
         rgb, xyz, gt = self.source.sample()
         hw = gt.shape
         profiles = SPLIT_PROFILES + ("clean",)
-        init = simulate_initial(gt, profiles[int(self.rng.integers(len(profiles)))], rng=self.rng)
+        init = simulate_initial(gt, profiles[int(self.rng.integers(len(profiles)))], rng=self.rng,
+                                depth=xyz[..., 2], rgb=rgb)
         root = SegGraph.from_labels(init, cfg.min_size, self.ncfg.edge_distance)
         if not root.masks:
             root = SegGraph.from_labels(gt, 50, self.ncfg.edge_distance)
         graphs, targets = candidate_graphs(root, gt, self.rng, max_graphs=cfg.max_graphs, min_size=cfg.min_size)
         pad = self.ncfg.padding
         items: dict[object, Item] = {}
+        unions: dict[tuple[bytes, bytes], Mask] = {}
+
+        def union(a: Mask, b: Mask) -> Mask:
+            k = (a.key, b.key)
+            if k not in unions:
+                unions[k] = a.union(b)
+            return unions[k]
+
         for g in graphs:
             for m in g.masks:
-                items.setdefault(m.key, mask_item(m, m.key, s, pad, False))
+                if m.key not in items:
+                    items[m.key] = mask_item(m, m.key, s, pad, False)
             for i, j in g.edges:
-                a, b = g.masks[i], g.masks[j]
-                k = ("pair",) + tuple(sorted((a.key, b.key)))
-                if k not in items:
-                    items[k] = mask_item(a.union(b), k, s, pad, False)
-            items.setdefault(("bg", g.foreground_key), bg_item(g, ("bg", g.foreground_key), s))
+                u = union(g.masks[i], g.masks[j])
+                if u.key not in items:
+                    items[u.key] = mask_item(u, u.key, s, pad, False)
+            bk = ("bg", g.foreground_key)
+            if bk not in items:
+                items[bk] = bg_item(g, bk, s)
         keys = list(items)
         n.eval()
         n.backbone.modality_tuning = cfg.modality_tuning  # frozen, as tuned in stage 1
@@ -348,8 +365,7 @@ class Trainer:
             vi.extend(index[m.key] for m in g.masks)
             ng.extend([gi] * (len(g.masks) + 1))
             for i, j in g.edges:
-                a, b = g.masks[i], g.masks[j]
-                k = index[("pair",) + tuple(sorted((a.key, b.key)))]
+                k = index[union(g.masks[i], g.masks[j]).key]
                 ei_rows += [k, k]
                 src += [base + 1 + i, base + 1 + j]
                 dst += [base + 1 + j, base + 1 + i]
@@ -383,6 +399,7 @@ class Trainer:
         step_fn = self.stage1_step if stage == 1 else self.stage2_step
         bar = tqdm(total=steps, initial=start, desc=f"stage {stage}", unit="step", dynamic_ncols=True)
         acc: dict[str, list[float]] = {}
+        failures: list[int] = []
         t0 = time.time()
         for step in range(start, steps):
             if step and step % 200 == 0:
@@ -391,6 +408,9 @@ class Trainer:
                 row = step_fn()
             except (ValueError, RuntimeError) as e:  # a degenerate frame: log and go on
                 self._log({"stage": stage, "step": step, "error": str(e)[:200]})
+                failures.append(step)
+                if len([f for f in failures if f > step - 50]) > 10:
+                    raise RuntimeError(f"more than 10 of the last 50 steps failed; last error: {e}") from e
                 bar.update(1)
                 continue
             for k, v in row.items():
