@@ -18,6 +18,7 @@ import logging
 import math
 import time
 from typing import Any, Optional
+from urllib.parse import quote
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -130,8 +131,8 @@ def problem_response(err: ServiceError, request: Optional[Request] = None) -> JS
     headers = {}
     if err.retry_after_s is not None:
         headers["Retry-After"] = str(max(1, math.ceil(err.retry_after_s)))
-    if err.field:
-        headers["X-Rice-Error-Field"] = err.field
+    if err.field:  # a client-chosen name (an unknown part or key): percent-encoded to stay a valid header value
+        headers["X-Rice-Error-Field"] = quote(err.field, safe="._:-[]")
     return JSONResponse(err.problem(instance=request.url.path if request else None, request_id=rid),
                         status_code=err.http_status, media_type=PROBLEM, headers=headers)
 
@@ -217,6 +218,8 @@ async def parse_multipart(headers: Headers, body: bytes, max_part: int) -> tuple
                     params = json.loads(data.decode("utf-8")) if data.strip() else {}
                 except (UnicodeDecodeError, json.JSONDecodeError) as e:
                     raise InvalidRequest("params", f"not valid JSON: {e}") from None
+                except RecursionError:  # e.g. 100000 × "[": json.loads recurses once per level
+                    raise InvalidRequest("params", "JSON nested too deeply") from None
             elif key in codecs.IMAGE_FIELDS:
                 blobs[key] = Blob(data=data)
             else:

@@ -212,7 +212,7 @@ def _raw_array(blob: Blob, name: str, max_pixels: int) -> np.ndarray:
     if shape[0] * shape[1] > max_pixels:
         raise InvalidRequest(name, f"{shape[1]}×{shape[0]} = {shape[0] * shape[1]} pixels exceeds the server limit "
                                    f"max_image_pixels={max_pixels}", http_status=413)
-    need = int(np.prod(shape)) * dtype.itemsize
+    need = math.prod(shape) * dtype.itemsize  # exact: np.prod wraps around int64 (8×8×2**58 "needs" 0 bytes)
     if len(body) != need:
         raise InvalidRequest(name, f"shape {list(shape)} of {dtype.name} needs {need} bytes, got {len(body)}")
     return np.frombuffer(body, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="), copy=True)

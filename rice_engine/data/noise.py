@@ -41,12 +41,9 @@ def valid_depth_mask(depth: np.ndarray) -> np.ndarray:
 
 def backproject(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """float32 metres H×W → organized point cloud float32 H×W×3 (camera frame); invalid → 0."""
-    h, w = depth.shape
-    ok = valid_depth_mask(depth)
-    z = np.where(ok, depth, 0).astype(np.float32)
-    u = (np.arange(w, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
-    v = (np.arange(h, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
-    return np.stack([z * u[None, :], z * v[:, None], z], axis=2)
+    from ..geometry import depth_to_xyz
+
+    return depth_to_xyz(depth, intr)
 
 
 def multiplicative_depth_noise(depth: np.ndarray, rng: np.random.Generator, cfg: DepthNoise = DepthNoise()) -> np.ndarray:
