@@ -257,6 +257,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
     g.add_argument("--device", default="auto")
     g.add_argument("--md", type=Path, default=None, help="also write the tables as Markdown")
+    g.add_argument("--figures-dir", default="docs", help="where --experiment figures writes its pictures")
     p.set_defaults(func=_run)
 
 
@@ -271,7 +272,7 @@ def _run_experiments(args: argparse.Namespace) -> int:
         return 2
     out = run_experiments(names, args.data, args.format, weights=args.weights,
                           methods=[m.strip() for m in args.methods.split(",") if m.strip()],
-                          seeds=args.seeds, limit=args.limit, device=args.device)
+                          seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=args.figures_dir)
     md = markdown(out)
     print(md)
     if args.json is not None:

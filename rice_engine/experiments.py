@@ -27,7 +27,7 @@ from tqdm import tqdm
 from .metrics import METRIC_KEYS, frame_metrics, graph_score_target, mean_metrics
 from .types import Frame, RefineParams
 
-EXPERIMENTS = ("sota", "ablation", "ranking", "ops")
+EXPERIMENTS = ("sota", "ablation", "ranking", "ops", "figures")
 DEFAULT_METHODS = ("uoisnet3d", "ucn", "maskrcnn", "pointgroup", "classical")
 TABLE_KEYS = ("overlap_Pn", "overlap_Rn", "overlap_Fn", "boundary_Pn", "boundary_Rn", "boundary_Fn", "F@.75", "Fn@.75")
 
@@ -156,6 +156,32 @@ def run_ops(refiner, frames, methods, seeds, params) -> dict[str, Any]:
     return out
 
 
+def make_figures(refiner, frames, out_dir: Path, method: str = "classical", n: int = 3,
+                 params: Optional[RefineParams] = None) -> dict[str, Any]:
+    """Paper-style figure (initial | refined | uncertainty | ground truth) for ``n`` frames spread
+    over the set, and the sample tree of the first of them with SGS-Net and true scores."""
+    from .viz import refinement_figure, save_rgb, tree_figure
+
+    params = params or RefineParams()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    picks = [frames[int(i)] for i in np.unique(np.linspace(0, len(frames) - 1, n).round().astype(int))]
+    rows, tree_img, info = [], None, []
+    for k, (name, frame, gt) in enumerate(picks):
+        init = initial_segmentation(method, frame, gt, k)
+        res = refiner.refine(frame, init, params=params, keep_tree=(k == 0))
+        rows.append(refinement_figure(frame.rgb, init, res.labels, res.uncertainty, gt, width=300))
+        a, b = frame_metrics(init, gt), frame_metrics(res.labels, gt)
+        info.append({"frame": name, "initial_Fn@.75": a["Fn@.75"], "rice_Fn@.75": b["Fn@.75"]})
+        if k == 0:
+            tree_img = tree_figure(frame.rgb, res.tree, gt)
+    w = max(r.shape[1] for r in rows)
+    fig = np.vstack([np.hstack([r, np.full((r.shape[0], w - r.shape[1], 3), 255, np.uint8)]) for r in rows])
+    save_rgb(out_dir / "refine_examples.png", fig)
+    save_rgb(out_dir / "sample_tree.png", tree_img)
+    return {"files": [str(out_dir / "refine_examples.png"), str(out_dir / "sample_tree.png")], "frames": info}
+
+
 # --------------------------------------------------------------------------------------- report
 def _pct(v: float) -> str:
     return f"{100 * v:.1f}"
@@ -202,13 +228,18 @@ def markdown(results: dict[str, Any]) -> str:
                 cells.append(f"{_pct(r['F@.75']['mean'])} / {_pct(r['Fn@.75']['mean'])}")
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
         lines.append("")
+    if "figures" in results:
+        f = results["figures"]
+        lines += ["### Figures", ""] + [f"![]({Path(x).name})" for x in f["files"]] + [""]
+        lines += [f"- {r['frame']}: F_n@.75 {_pct(r['initial_Fn@.75'])} → {_pct(r['rice_Fn@.75'])}" for r in f["frames"]]
+        lines.append("")
     return "\n".join(lines)
 
 
 def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optional[str] = None,
                     methods: Sequence[str] = DEFAULT_METHODS, seeds: int = 5, limit: Optional[int] = None,
                     device: str = "auto", params: Optional[RefineParams] = None,
-                    ablation_method: str = "uoisnet3d") -> dict[str, Any]:
+                    ablation_method: str = "uoisnet3d", figures_dir: Optional[str] = None) -> dict[str, Any]:
     from .refiner import Refiner
 
     refiner = Refiner.load(weights, device=device)
@@ -228,5 +259,7 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
         out["ranking"] = run_ranking(refiner, frames, ablation_method, seed_list, params)
     if "ops" in names:
         out["ops"] = run_ops(refiner, frames, [m for m in methods if m != "classical"], seed_list[:2], params)
+    if "figures" in names:
+        out["figures"] = make_figures(refiner, frames, Path(figures_dir or "docs"), method=methods[-1])
     out["wall_s"] = time.time() - t0
     return out

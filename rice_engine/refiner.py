@@ -48,6 +48,7 @@ class Refiner:
         self._device = device
         self.version = version
         self.meta = meta or {}
+        self.chunk = 8 if device.type == "cpu" else 32  # crops per network call (fixed: see encoding.py)
 
     @property
     def device(self) -> str:
@@ -82,7 +83,7 @@ class Refiner:
     # ------------------------------------------------------------------ refine
     def refine(self, frame: Frame, initial_labels: np.ndarray, foreground: Optional[np.ndarray] = None,
                params: Optional[RefineParams] = None,
-               should_stop: Optional[Callable[[], bool]] = None) -> RefineResult:
+               should_stop: Optional[Callable[[], bool]] = None, keep_tree: bool = False) -> RefineResult:
         """Refine ``initial_labels`` (integer H×W, 0 = background) of ``frame``.
 
         ``foreground`` (bool H×W) feeds the Add operation; without it the table-plane
@@ -124,7 +125,7 @@ class Refiner:
             notes.append(f"{n_in - len(root.masks)} of {n_in} initial masks are smaller than "
                          f"params.min_size={params.min_size} px and were dropped")
 
-        enc = FrameEncoder(self.nets, frame.rgb, xyz, device=self._device, cache=params.cache)
+        enc = FrameEncoder(self.nets, frame.rgb, xyz, device=self._device, cache=params.cache, chunk=self.chunk)
         timings["backbone"] = enc.backbone_time
         ctx = OpContext(enc, params, foreground)
         t = time.perf_counter()
@@ -149,7 +150,7 @@ class Refiner:
             notes.append("stopped early (deadline or cancellation): best graph found so far")
         return RefineResult(labels=labels, uncertainty=uncertainty, contour_mean=contour_mean, objects=objects,
                             score=best.score, stats=tree.stats, timings=timings, partial=tree.partial,
-                            notes=notes, model_version=self.version)
+                            notes=notes, model_version=self.version, tree=tree if keep_tree else None)
 
     @staticmethod
     def _estimate_foreground(xyz: np.ndarray, valid: np.ndarray) -> Optional[np.ndarray]:

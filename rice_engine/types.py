@@ -307,6 +307,7 @@ class RefineResult:
     partial: bool = False
     notes: list[str] = field(default_factory=list)
     model_version: str = ""
+    tree: Any = field(default=None, repr=False, compare=False)  # the SampleTree, with keep_tree=True
 
     def summary(self) -> dict[str, Any]:
         """Everything but the arrays, JSON-ready."""

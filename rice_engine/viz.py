@@ -97,3 +97,39 @@ def refinement_figure(rgb: np.ndarray, initial: np.ndarray, refined: np.ndarray,
 
 def save_rgb(path, img: np.ndarray) -> None:
     cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def tree_figure(rgb: np.ndarray, tree, gt: Optional[np.ndarray] = None, thumb: int = 200,
+                max_per_row: int = 9) -> np.ndarray:
+    """The sample tree drawn level by level: each graph as an overlay thumbnail captioned with its
+    SGS-Net score and, given ground truth, its true score 0.8·F + 0.2·F@.75 (paper appendix figure).
+    The best graph is framed in green; arrows are replaced by a "parent #i" caption."""
+    from .metrics import graph_score_target
+
+    best = tree.best()
+    by_depth: dict[int, list[int]] = {}
+    for i, n in enumerate(tree.nodes):
+        by_depth.setdefault(n.depth, []).append(i)
+    rows = []
+    for depth in sorted(by_depth):
+        cells = []
+        for i in by_depth[depth][:max_per_row]:
+            n = tree.nodes[i]
+            img = overlay(rgb, n.graph.labels)
+            h = int(round(img.shape[0] * thumb / img.shape[1]))
+            img = cv2.resize(img, (thumb, h), interpolation=cv2.INTER_AREA)
+            if i == best:
+                cv2.rectangle(img, (0, 0), (thumb - 1, h - 1), (0, 200, 0), 4)
+            cap = f"#{i} {n.op} sgs {n.score:.3f}"
+            if gt is not None:
+                cap += f" gt {graph_score_target(n.graph.labels, gt):.3f}"
+            if n.parent is not None:
+                cap = f"{cap} <#{n.parent}"
+            bar = np.full((18, thumb, 3), 255, np.uint8)
+            cv2.putText(bar, cap, (3, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+            cells.append(np.vstack([bar, img]))
+        row = np.hstack([np.hstack([c, np.full((c.shape[0], 4, 3), 255, np.uint8)]) for c in cells])
+        rows.append(titled(row, f"depth {depth}"))
+    width = max(r.shape[1] for r in rows)
+    rows = [np.hstack([r, np.full((r.shape[0], width - r.shape[1], 3), 255, np.uint8)]) for r in rows]
+    return np.vstack(rows)

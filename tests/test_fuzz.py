@@ -131,7 +131,7 @@ BASES = {
 def mutated_image(draw) -> bytes:
     """A valid PNG/JPEG with bytes flipped, cut, inserted or spliced."""
     data = bytearray(BASES[draw(st.sampled_from(sorted(BASES)))])
-    for _ in range(draw(st.integers(1, 4))):
+    for _ in range(draw(st.integers(0, 4))):
         op = draw(st.sampled_from(["flip", "truncate", "insert", "header"]))
         if op == "flip" and data:
             i = draw(st.integers(0, len(data) - 1))
@@ -426,7 +426,7 @@ HOSTILE = [
                                            "application/octet-stream")), 413, "depth"),
     ("npy_shape_overflows_int64", dict(rgb=("r.npy", npy_header((48, 64, 2**58)), "application/octet-stream")), 400,
      "rgb"),
-    ("npy_zero_dims", dict(depth=raw_npy("d", np.zeros((0, 64), np.float32))), 400, "depth.shape"),
+    ("npy_zero_dims", dict(depth=raw_npy("d", np.zeros((0, 64), np.float32))), 400, "depth"),
     ("npy_4d", dict(depth=raw_npy("d", np.zeros((48, 64, 1, 1), np.float32))), 400, "depth.shape"),
     ("inf_depth", dict(depth=raw_npy("d", np.where(DEPTH > 1, np.inf, DEPTH).astype(np.float32))), 400, "depth"),
     ("negative_depth", dict(depth=raw_npy("d", -DEPTH)), 400, "depth"),
@@ -497,9 +497,27 @@ def test_hostile_multipart_framing(served) -> None:
         tally("rest.framing", "refused" if 400 <= r.status_code < 500 else f"status_{r.status_code}")
         assert 400 <= r.status_code < 500, (body[:60], r.status_code, r.text[:200])
         assert r.json()["detail"]
-    r = served.http.post("/v1/refine", content=b"\0" * 1000,
-                         headers={"Content-Type": "application/x-protobuf", "Content-Length": "banana"})
-    assert r.status_code == 400
+    # lies about the body length, which httpx will not send: a raw socket
+    for cl, body in (("banana", b"\0" * 10), ("-5", b"\0" * 10), ("10", b"\0" * 10000)):
+        status = raw_post(served.ports["http"], b"POST /v1/refine HTTP/1.1\r\nHost: x\r\nConnection: close\r\n"
+                          b"Content-Type: application/x-protobuf\r\nContent-Length: " + cl.encode() + b"\r\n\r\n" + body)
+        tally("rest.framing", "refused" if 400 <= status < 500 else f"status_{status}")
+        assert 400 <= status < 500, (cl, status)
+
+
+def raw_post(port: int, request: bytes) -> int:
+    """Send raw bytes, return the HTTP status of the first response."""
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(request)
+        data = b""
+        while b"\r\n" not in data:
+            chunk = sock.recv(4096)
+            if not chunk:
+                break
+            data += chunk
+    return int(data.split(b" ", 2)[1])
 
 
 def test_truncated_protobufs_rest_and_grpc(served) -> None:
@@ -535,8 +553,11 @@ def test_absurd_raw_dimensions_over_grpc(served) -> None:
 
     ch = grpc.insecure_channel(served.grpc)
     call = ch.unary_unary("/rice.v1.Refiner/Refine", request_serializer=None, response_deserializer=None)
-    bad = [([2**31, 2**31], 16, "rgb"), ([0, 64, 3], 0, "rgb.shape"), ([48, 64, 2**30], 64, "rgb"),
-           ([48], 48, "rgb.shape"), ([1, 1, 1, 1, 1], 1, "rgb.shape"), ([2**32 - 1, 1], 8, "rgb")]
+    # (shape, bytes sent, field named): sizes first (413), then the other images must match rgb, then the
+    # byte count must match the shape
+    bad = [([2**31, 2**31], 16, "rgb"), ([0, 64, 3], 1, "depth"), ([48, 64, 2**30], 64, "rgb"),
+           ([48], 48, "rgb.shape"), ([48, 64, 1, 1, 1], 1, "rgb.shape"), ([2**32 - 1, 1], 8, "rgb"),
+           ([48, 64, 3], 48 * 64 * 3 - 1, "rgb"), ([48, 64, 4], 48 * 64 * 4, "rgb")]
     try:
         for shape, n, field in bad:
             req = pb.RefineRequest.FromString(VALID_PB)
@@ -555,7 +576,7 @@ def test_absurd_raw_dimensions_over_grpc(served) -> None:
                                  HealthCheck.data_too_large])
 @given(rgb=st.one_of(mutated_image(), st.binary(max_size=64)),
        initial=st.one_of(st.just(BASES["labels16"]), mutated_image()),
-       params=st.one_of(options(), st.text(max_size=40)))
+       params=st.one_of(options(), st.text(max_size=40), st.just({"intrinsics": INTR_D, "depth_scale": 0.001})))
 def test_fuzzed_multipart_never_a_server_error(served, rgb, initial, params) -> None:
     assume(small_header(rgb) or not rgb.startswith((b"\x89PNG", b"\xff\xd8")))
     body = params if isinstance(params, str) else json.dumps(params)
@@ -570,7 +591,8 @@ def test_schemathesis_against_the_openapi_spec(served) -> None:
     content types and response schemas. ("Positive data accepted" is off: the spec cannot say which images are
     decodable or that depth-or-xyz is required.)"""
     import hypothesis.errors
-    import schemathesis
+
+    schemathesis = pytest.importorskip("schemathesis")  # the dev extra
     from schemathesis import GenerationMode
     from schemathesis.specs.openapi.checks import positive_data_acceptance
 
@@ -585,7 +607,8 @@ def test_schemathesis_against_the_openapi_spec(served) -> None:
             @given(case=op.as_strategy(generation_mode=mode))
             def check(case) -> None:
                 r = case.call(base_url=served.url)
-                tally("schemathesis", "refused" if 400 <= r.status_code < 500 else f"status_{r.status_code}")
+                tally("schemathesis", "accepted" if r.status_code < 300 else
+                      "refused" if 400 <= r.status_code < 500 else f"status_{r.status_code}")
                 case.validate_response(r, excluded_checks=[positive_data_acceptance])
 
             try:
@@ -617,5 +640,6 @@ def test_server_stayed_healthy_and_memory_bounded(served) -> None:
     if os.environ.get("RICE_FUZZ_REPORT"):
         Path(os.environ["RICE_FUZZ_REPORT"]).write_text(json.dumps(summary, indent=2) + "\n")
     assert summary["_total"]["other"] == 0, summary
-    # 4 MB payload limit, 1 Mpx image limit: a request may hold a few copies; bombs were refused unread
-    assert hwm - served.rss0_kib < 250 * 1024, f"API peak RSS grew {(hwm - served.rss0_kib) / 1024:.0f} MiB"
+    # 4 MB payload limit, 1 Mpx image limit: a request may hold a few copies; the bombs were refused unread
+    # (decoding the 4000×4000 one as RGB alone would take 64 MiB)
+    assert hwm - served.rss0_kib < 64 * 1024, f"API peak RSS grew {(hwm - served.rss0_kib) / 1024:.0f} MiB"
