@@ -10,6 +10,7 @@ SERVICE_COMMANDS = [
     "service.serve_cli",   # rice serve
     "service.client_cli",  # rice client | demo
     "service.loadtest",    # rice loadtest
+    "service.bench",       # rice bench-service
 ]
 
 

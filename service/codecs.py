@@ -424,7 +424,9 @@ def _plain(x: Any) -> Any:
 def summary(result: RefineResult, req: DecodedRequest, extra_timings: dict[str, float]) -> dict[str, Any]:
     """The non-array part of a response, JSON-ready."""
     s = _plain(result.summary())
-    s["timings"] = {**{k: float(v) for k, v in result.timings.items()}, **extra_timings}
+    engine = {k: float(v) for k, v in result.timings.items()}
+    # the engine's own total survives as "engine"; "total" is the service's end-to-end time
+    s["timings"] = {**engine, "engine": engine.get("total", 0.0), **extra_timings}
     s["notes"] = list(req.notes) + list(result.notes)
     s["request_id"] = req.request_id
     s["height"], s["width"] = int(result.labels.shape[0]), int(result.labels.shape[1])

@@ -18,8 +18,10 @@ another request's id is *mismatched*; a request the server counted twice (its
 with injected faults (``service.testing.fault_seed``; stub engine only) must get
 the error their fault implies; ``kill`` requests have their worker SIGKILLed
 mid-request by this command (loopback only, the worker's pid from ``/readyz``)
-and must still succeed, on their second attempt. The run is bounded by ``--requests`` and
-``--max-duration-s``; every request by ``--timeout-s``.
+and must still succeed, on their second attempt. Refusals (``overloaded``,
+``no-healthy-worker``, ``draining``) are clear answers but must carry a retry
+hint. The run is bounded by ``--requests`` and ``--max-duration-s``, every
+request by ``--timeout-s``.
 
 ``--soak`` samples the resident memory (``VmRSS`` in ``/proc/<pid>/status``)
 of the API process and of every worker each ``--sample-every`` requests and
@@ -749,8 +751,9 @@ def format_report(r: dict[str, Any]) -> str:
     ]
     if fl["injected"] or fl["worker_kills"]:
         lines.append(f"faults injected {json.dumps(fl['injected'])}, as expected {json.dumps(fl['as_expected'])}, "
-                     f"worker kills {fl['worker_kills']} (then ok on retry {fl['killed_then_ok_on_retry']}), restarts {fl['worker_restarts']}, stalls "
-                     f"{fl['worker_stalls']}, retries {fl['retries']}; full strength after: "
+                     f"worker kills {fl['worker_kills']} (then ok on retry {fl['killed_then_ok_on_retry']}), "
+                     f"restarts {fl['worker_restarts']}, stalls {fl['worker_stalls']}, retries {fl['retries']}; "
+                     f"full strength after: "
                      f"{fl['full_strength_after']} ({fl['recovery_s']} s)")
     if "soak" in r:
         s = r["soak"]

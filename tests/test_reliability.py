@@ -360,6 +360,8 @@ def test_sigterm_under_load_drains_and_loses_nothing(served) -> None:
     for d in logged:  # what the server logged is what the client got
         o = by_id[d["request_id"]]
         assert str(d["status"]) == o.status, (d, o)
+    print("\nSIGTERM under load:", json.dumps({"by_category": led["by_category"], "exit_s": round(exit_s, 2),
+                                               "server_logged": len(server_ids), "probes": probes}))
     cats = {o.category for o in by_id.values()}
     assert cats <= {"ok", "overloaded", "draining", "transport"}, cats
     assert led["refusal_without_retry_hint"] == 0
