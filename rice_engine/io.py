@@ -38,6 +38,9 @@ def image_size(data: bytes) -> Optional[tuple[int, int]]:
                 i += 1
                 continue
             marker = data[i + 1]
+            if marker == 0xFF:  # fill byte before a marker
+                i += 1
+                continue
             if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
                 i += 2
                 continue

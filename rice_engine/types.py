@@ -225,6 +225,8 @@ class RefineParams:
             self.deadline_ms = float(self.deadline_ms)
         if isinstance(self.ops, str):
             self.ops = (self.ops,)
+        if not isinstance(self.ops, (tuple, list, set, frozenset)):
+            raise InputError("params.ops", f"expected a list of operations from {list(ALL_OPS)}, got {self.ops!r}")
         ops = tuple(self.ops)
         bad = [o for o in ops if o not in ALL_OPS]
         if bad or not ops:

@@ -262,7 +262,6 @@ def test_decode_request_refuses_hostile_params(opts) -> None:
                           st.one_of(json_values, st.integers(-2**64, 2**64), st.sampled_from([np.int64(3), np.nan])),
                           max_size=5))
 def test_refine_params_validate_or_raise_input_error(kw: dict) -> None:
-    assume(isinstance(kw.get("ops", ()), (str, list, tuple, dict)))  # see the xfail test below
     try:
         p = RefineParams(**kw)
     except InputError as e:
@@ -274,10 +273,6 @@ def test_refine_params_validate_or_raise_input_error(kw: dict) -> None:
     tally("RefineParams", "accepted")
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError,
-                   reason="rice_engine.types.RefineParams.validate: tuple(self.ops) raises TypeError for a "
-                          "non-iterable ops (None, 5); it should raise InputError('params.ops'). Not reachable "
-                          "through the service (its params schema makes ops a list); remove this mark once fixed")
 @pytest.mark.parametrize("ops", [None, 5])
 def test_refine_params_non_iterable_ops_is_an_input_error(ops) -> None:
     with pytest.raises(InputError):

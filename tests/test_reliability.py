@@ -107,7 +107,9 @@ def test_faults_under_load_lose_nothing(pool_server) -> None:
     assert fl["worker_kills"] >= 1 and fl["killed_then_ok_on_retry"] == fl["worker_kills"]
     # every exit fault kills two workers, every hang is a stall, every kill a death: all replaced
     assert fl["worker_restarts"] >= fl["worker_kills"] + 2 * fl["as_expected"]["exit"] + fl["worker_stalls"]
-    assert fl["worker_stalls"] >= 1 and fl["full_strength_after"]
+    ran_hangs = [o for o in rep["_outcomes"] if o.fault == "hang" and o.category == "deadline-exceeded"
+                 and "waiting for a worker" not in o.detail]
+    assert fl["worker_stalls"] >= len(ran_hangs) and fl["full_strength_after"]
     assert pool.ready_count == pool.size and not (set(pool.worker_pids().values()) & pids)
 
 
@@ -203,6 +205,7 @@ def test_restart_backoff_doubles_resets_and_is_counted(one_worker) -> None:
     before_metric = metric(url, "rice_worker_restarts_total", reason="exit")
     before_slot = snapshot(url)["workers"][0]["restarts"]
     held = [_restarting_for(url, snapshot(url)["workers"][0]["pid"]) for _ in range(3)]
+    print("\nrestart back-off (s):", [round(h, 2) for h in held])
     # consecutive failures: at once, then restart_backoff_s × 2, × 4 (0, 1.0, 2.0 s)
     assert held[0] < 0.4, held
     assert 0.8 <= held[1] < 2.0, held
