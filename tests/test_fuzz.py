@@ -414,7 +414,7 @@ HOSTILE = [
     ("png_claims_2e9_pixels", dict(depth=("d.png", png_bomb(1, 1)[:16] + struct.pack(">II", 50000, 50000)
                                           + png_bomb(1, 1)[24:], "image/png")), 413, "depth"),
     ("jpeg_sof_claims_60000x60000", dict(rgb=("rgb.jpg", jpeg_with_size(60000, 60000), "image/jpeg")), 413, "rgb"),
-    ("jpeg_header_unreadable", dict(rgb=("rgb.jpg", b"\xff\xd8\xff\xff\xff" + rio.encode_rgb(RGB, ".jpg")[2:],
+    ("jpeg_header_unreadable", dict(rgb=("rgb.jpg", b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"\x00" * 64,
                                          "image/jpeg")), 400, "rgb"),
     ("npy_claims_1e10_pixels", dict(depth=("d.npy", npy(np.zeros((1, 1), np.float32)).replace(b"(1, 1)",
                                                                                                 b"(100000, 100000)"),
@@ -638,3 +638,9 @@ def test_server_stayed_healthy_and_memory_bounded(served) -> None:
     # 4 MB payload limit, 1 Mpx image limit: a request may hold a few copies; the bombs were refused unread
     # (decoding the 4000×4000 one as RGB alone would take 64 MiB)
     assert hwm - served.rss0_kib < 64 * 1024, f"API peak RSS grew {(hwm - served.rss0_kib) / 1024:.0f} MiB"
+
+
+def test_jpeg_fill_bytes_before_a_marker_are_skipped_by_the_size_reader() -> None:
+    data = rio.encode_rgb(RGB, ".jpg")
+    padded = b"\xff\xd8\xff\xff\xff" + data[2:]  # legal fill bytes before the first marker
+    assert rio.image_size(padded) == rio.image_size(data) == (RGB.shape[1], RGB.shape[0])
