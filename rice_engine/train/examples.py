@@ -203,12 +203,18 @@ class RandomOps:
 
 
 def candidate_graphs(root: SegGraph, gt: np.ndarray, rng: np.random.Generator, *, iterations: int = 3,
-                     branch: int = 3, max_graphs: int = 32, min_size: int = 250) -> tuple[list[SegGraph], np.ndarray]:
-    """A random tree of perturbed graphs from ``root`` plus the GT graph, and their targets
-    0.8·F + 0.2·F@.75 (the SGS-Net regression target)."""
+                     branch: int = 3, max_graphs: int = 32, min_size: int = 250,
+                     extra: Optional[list[SegGraph]] = None) -> tuple[list[SegGraph], np.ndarray]:
+    """A random tree of perturbed graphs from ``root`` plus ``extra`` graphs (e.g. children that
+    the SO-Nets propose, as at inference) and the GT graph, and their targets 0.8·F + 0.2·F@.75
+    (the SGS-Net regression target)."""
     ops = RandomOps(gt, rng, min_size)
     graphs = [root]
     seen = {root.keyset}
+    for g in extra or []:
+        if g.keyset not in seen:
+            seen.add(g.keyset)
+            graphs.append(g)
     leaves = [root]
     for _ in range(iterations):
         new_leaves = []

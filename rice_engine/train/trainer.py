@@ -55,6 +55,7 @@ class TrainConfig:
     min_size: int = 250
     depth_noise: bool = True
     modality_tuning: bool = True
+    so_net_children: bool = True  # stage 2 also scores children the SO-Nets propose (see so_net_children)
     init: Optional[str] = None  # start from these weights (e.g. to retrain only stage 2)
     net: dict[str, Any] = field(default_factory=dict)
 
@@ -309,6 +310,32 @@ class Trainer:
     def stage2_params(self) -> list[torch.nn.Parameter]:
         return list(self.nets.sgs.parameters())
 
+    def so_net_children(self, rgb: np.ndarray, xyz: np.ndarray, root: SegGraph, k: int = 8) -> list[SegGraph]:
+        """Children of ``root`` that the (frozen) SO-Nets propose, one perturbation each.
+
+        SGS-Net decides between a graph and *these* at inference; random line splits alone are
+        easy to tell from good ones, the SplitNet splits along a wrong edge are not. The score
+        threshold is lower than at inference so borderline proposals are seen too."""
+        if not self.cfg.so_net_children:
+            return []
+        from ..encoding import FrameEncoder
+        from ..ops.graph_ops import OpContext
+        from ..types import RefineParams
+
+        self.nets.eval()
+        enc = FrameEncoder(self.nets, rgb, xyz, device=self.device)
+        ctx = OpContext(enc, RefineParams(threshold=0.4, perturbations=1, min_size=self.cfg.min_size), None)
+        out: list[SegGraph] = []
+        for op in ("split", "merge"):
+            props = ctx.proposals(op, root, None)
+            good = np.flatnonzero(props.scores >= 0.4)
+            for i in self.rng.permutation(good)[: k // 2]:
+                one = type(props)(op, np.where(np.arange(len(props.scores)) == i, props.scores, 0.0), props.payloads)
+                child = ctx.make_child(root, one, self.rng)
+                if child is not None:
+                    out.append(child)
+        return out
+
     def stage2_step(self) -> dict[str, float]:
         from ..data.perturb import simulate_initial
 
@@ -321,7 +348,9 @@ class Trainer:
         root = SegGraph.from_labels(init, cfg.min_size, self.ncfg.edge_distance)
         if not root.masks:
             root = SegGraph.from_labels(gt, 50, self.ncfg.edge_distance)
-        graphs, targets = candidate_graphs(root, gt, self.rng, max_graphs=cfg.max_graphs, min_size=cfg.min_size)
+        extra = self.so_net_children(rgb, xyz, root)
+        graphs, targets = candidate_graphs(root, gt, self.rng, max_graphs=cfg.max_graphs + len(extra),
+                                           min_size=cfg.min_size, extra=extra)
         pad = self.ncfg.padding
         items: dict[object, Item] = {}
         unions: dict[tuple[bytes, bytes], Mask] = {}
