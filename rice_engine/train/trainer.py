@@ -55,6 +55,7 @@ class TrainConfig:
     min_size: int = 250
     depth_noise: bool = True
     modality_tuning: bool = True
+    rank_weight: float = 1.0  # RankNet term on top of the paper's BCE (the tree only compares scores)
     so_net_children: bool = True  # stage 2 also scores children the SO-Nets propose (see so_net_children)
     init: Optional[str] = None  # start from these weights (e.g. to retrain only stage 2)
     net: dict[str, Any] = field(default_factory=dict)
@@ -405,6 +406,8 @@ class Trainer:
         logits = n.sgs(v, e, ei, torch.tensor(ng, device=dev), len(graphs))
         tgt = torch.from_numpy(targets).to(dev)
         loss = F.binary_cross_entropy_with_logits(logits, tgt)
+        if cfg.rank_weight > 0 and len(graphs) > 1:
+            loss = loss + cfg.rank_weight * pairwise_rank_loss(logits, tgt)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -477,6 +480,23 @@ class Trainer:
         save_checkpoint(self.nets, final, meta)
         plot_curves(self.log_path, self.out / "loss.png")
         return final
+
+
+def pairwise_rank_loss(logits: torch.Tensor, target: torch.Tensor, min_gap: float = 0.005) -> torch.Tensor:
+    """RankNet loss over all pairs of graphs whose targets differ by more than ``min_gap``:
+    mean softplus(−(z_i − z_j)·sign(t_i − t_j)), weighted by |t_i − t_j|.
+
+    The sample tree keeps a child only if SGS-Net scores it above its parent, so the order of
+    scores is what matters (paper section 4.5); BCE to the target alone learned the level of the
+    scores far better than their order in our runs.
+    """
+    dz = logits[:, None] - logits[None, :]
+    dt = target[:, None] - target[None, :]
+    mask = dt.abs() > min_gap
+    if not mask.any():
+        return logits.sum() * 0.0
+    w = dt.abs()[mask]
+    return (F.softplus(-dz[mask] * torch.sign(dt[mask])) * w).sum() / w.sum()
 
 
 def _spearman(a: np.ndarray, b: np.ndarray) -> float:
