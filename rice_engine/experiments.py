@@ -118,7 +118,7 @@ def run_ranking(refiner, frames, method, seeds, params) -> dict[str, Any]:
     from .ops.graph_ops import OpContext
     from .tree import build_tree, score_graphs
 
-    p0 = replace(params, branch=1, iterations=5, use_sgs=False)
+    p0 = replace(refiner.resolve_params(params), branch=1, iterations=5, use_sgs=False)
     res: dict[str, list[float]] = {"sgs": [], "so": [], "min": [], "mae": []}
     bar = tqdm(total=len(seeds) * len(frames), desc="ranking", unit="frame")
     for seed in seeds:

@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                  ("max-nodes", 350, None), ("max-edges", 1750, None), ("seed", 0, None),
                                  ("min-size", 250, "minimum mask area (px)")):
         p.add_argument(f"--{name}", type=int, default=default, help=help_)
-    p.add_argument("--threshold", type=float, default=0.7)
+    p.add_argument("--threshold", type=float, default=None, help="SO-Net score threshold (default: the model's calibrated value)")
     p.add_argument("--deadline-ms", type=float, default=None)
     p.add_argument("--no-cache", action="store_true", help="encode every graph from scratch (reference behaviour)")
     p.set_defaults(func=run)

@@ -49,6 +49,9 @@ class Refiner:
         self.version = version
         self.meta = meta or {}
         self.chunk = 8 if device.type == "cpu" else 32  # crops per network call (fixed: see encoding.py)
+        # SO-Net score threshold used when a request leaves it unset: calibrated per checkpoint
+        # on a validation split (model card); the paper's 0.7 for checkpoints that carry none
+        self.default_threshold = float(self.meta.get("threshold", 0.7))
 
     @property
     def device(self) -> str:
@@ -92,7 +95,7 @@ class Refiner:
         flagged partial (as when ``params.deadline_ms`` passes).
         """
         t0 = time.perf_counter()
-        params = (params or RefineParams()).validate()
+        params = self.resolve_params(params)
         if not isinstance(frame, Frame):
             raise InputError("frame", f"expected rice_engine.Frame, got {type(frame).__name__}")
         hw = (frame.height, frame.width)
@@ -151,6 +154,15 @@ class Refiner:
         return RefineResult(labels=labels, uncertainty=uncertainty, contour_mean=contour_mean, objects=objects,
                             score=best.score, stats=tree.stats, timings=timings, partial=tree.partial,
                             notes=notes, model_version=self.version, tree=tree if keep_tree else None)
+
+    def resolve_params(self, params: Optional[RefineParams] = None) -> RefineParams:
+        """Validated params with the model's defaults filled in (the threshold)."""
+        import dataclasses
+
+        params = (params or RefineParams()).validate()
+        if params.threshold is None:
+            params = dataclasses.replace(params, threshold=self.default_threshold)
+        return params
 
     @staticmethod
     def _estimate_foreground(xyz: np.ndarray, valid: np.ndarray) -> Optional[np.ndarray]:

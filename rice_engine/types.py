@@ -183,7 +183,7 @@ class RefineParams:
     iterations: int = 3  # K
     branch: int = 3  # B
     perturbations: int = 3
-    threshold: float = 0.7
+    threshold: Optional[float] = None  # None: the checkpoint's calibrated value (paper: 0.7)
     max_nodes: int = 350
     max_edges: int = 1750
     deadline_ms: Optional[float] = None
@@ -212,11 +212,12 @@ class RefineParams:
         _int("max_edges", 0, 10**8)
         _int("seed", 0, 2**63 - 1)
         _int("min_size", 1, 10**7)
-        if isinstance(self.threshold, bool) or not isinstance(self.threshold, (int, float, np.floating)):
-            raise InputError("params.threshold", f"expected a number, got {self.threshold!r}")
-        if not 0.0 <= float(self.threshold) <= 1.0:
-            raise InputError("params.threshold", f"must lie in [0, 1], got {self.threshold}")
-        self.threshold = float(self.threshold)
+        if self.threshold is not None:
+            if isinstance(self.threshold, bool) or not isinstance(self.threshold, (int, float, np.floating)):
+                raise InputError("params.threshold", f"expected a number, got {self.threshold!r}")
+            if not 0.0 <= float(self.threshold) <= 1.0:
+                raise InputError("params.threshold", f"must lie in [0, 1], got {self.threshold}")
+            self.threshold = float(self.threshold)
         if self.deadline_ms is not None:
             if isinstance(self.deadline_ms, bool) or not isinstance(self.deadline_ms, (int, float, np.floating)):
                 raise InputError("params.deadline_ms", f"expected a number of milliseconds, got {self.deadline_ms!r}")

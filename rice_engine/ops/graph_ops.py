@@ -76,6 +76,10 @@ class OpContext:
 
     def __init__(self, enc, params: RefineParams, foreground: Optional[np.ndarray]):
         self.enc = enc
+        if params.threshold is None:  # unresolved (Refiner.resolve_params fills the model's value)
+            import dataclasses
+
+            params = dataclasses.replace(params, threshold=0.7)
         self.params = params
         self.foreground = foreground
         self.split_cache: dict[bytes, Optional[tuple[float, list[Mask]]]] = {}
