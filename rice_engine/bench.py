@@ -124,7 +124,7 @@ def count_flops(refiner, frame: Frame, crops: int) -> dict[str, float]:
 
 
 def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5, sweep: bool = True,
-              threads: Optional[int] = None, device: str = "cpu") -> dict[str, Any]:
+              threads: Optional[int] = None, device: str = "cpu", threshold: Optional[float] = None) -> dict[str, Any]:
     from .data.perturb import simulate_initial
     from .refiner import Refiner
 
@@ -133,8 +133,8 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
 
     frame, gt = bench_scene(objects, 0)
     initial = simulate_initial(gt, "uoisnet3d", seed=0)
-    ref = RefineParams()
-    out: dict[str, Any] = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
+    ref = refiner.resolve_params(RefineParams(threshold=threshold))
+    out: dict[str, Any] = {"threshold": ref.threshold, "machine": {"platform": platform.platform(), "processor": platform.processor(),
                                        "torch": torch.__version__, "threads": torch.get_num_threads(),
                                        "device": refiner.device},
                            "model_version": refiner.version, "objects": objects,
@@ -176,7 +176,8 @@ def format_report(r: dict[str, Any]) -> str:
     ref = r["reference"]
     lines = [f"engine benchmark — {r['machine']['platform']}, torch {r['machine']['torch']}, "
              f"{r['machine']['threads']} threads, {r['machine']['device']}, weights {r['model_version']}",
-             f"reference case: 640×480, {r['objects']} objects ({r['initial_objects']} initial masks), K=3 B=3, 350/1750",
+             f"reference case: 640×480, {r['objects']} objects ({r['initial_objects']} initial masks), K=3 B=3, 350/1750, "
+             f"threshold {r['threshold']}",
              "", f"{'mode':<10}{'p50 s':>8}{'p90 s':>8}{'graphs':>8}{'crops':>7}  " + " ".join(f"{s[:10]:>10}" for s in STAGES + ('bookkeeping',))]
     for mode in ("cached", "uncached"):
         c = ref[mode]
@@ -206,12 +207,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-sweep", action="store_true", help="only the reference case")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--device", default="cpu", help="cpu, cuda:0, auto")
+    p.add_argument("--threshold", type=float, default=None, help="SO-Net threshold (default: the model's)")
     p.add_argument("--json", type=Path, default=Path("bench_engine.json"))
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    r = run_bench(args.weights, args.objects, args.repeats, not args.no_sweep, args.threads, args.device)
+    r = run_bench(args.weights, args.objects, args.repeats, not args.no_sweep, args.threads, args.device,
+                  args.threshold)
     print(format_report(r))
     args.json.write_text(json.dumps(r, indent=1) + "\n")
     print(f"wrote {args.json}")
