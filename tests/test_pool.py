@@ -19,6 +19,7 @@ from service.errors import (DeadlineExceeded, Draining, EngineFailed, EngineOutO
 from service.pool import WorkerPool
 from service.testing import fault_seed, synthetic_frame
 from service.transport import recv_msg, send_msg
+from helpers import wait_for
 
 STUB = "service.testing:StubRefiner"
 
@@ -56,13 +57,6 @@ def payload(seed: int = 0) -> dict:
             "foreground": None, "params": RefineParams(seed=seed)}
 
 
-def wait_for(cond, timeout: float = 10.0, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 @pytest.fixture(scope="module")

@@ -24,13 +24,13 @@ import httpx
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from prometheus_client.parser import text_string_to_metric_families
 
 from service.client import GrpcClient, RestClient, RiceError
 from service.config import Settings
 from service.loadtest import LoadSpec, Outcome, Target, memory_trend, run_load
 from service.server import ThreadedServer
 from service.testing import fault_seed, synthetic_frame
+from helpers import metric, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 STUB = "service.testing:StubRefiner"
@@ -43,19 +43,8 @@ def settings(**kw) -> Settings:
     return Settings(**d)
 
 
-def metric(url: str, name: str, headers=None, **labels) -> float:
-    text = httpx.get(url + "/metrics", headers=headers or {}).text
-    return sum(s.value for f in text_string_to_metric_families(text) for s in f.samples
-               if s.name == name and all(s.labels.get(k) == v for k, v in labels.items()))
 
 
-def wait_for(cond, timeout=10.0, step=0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 def snapshot(url: str) -> dict:

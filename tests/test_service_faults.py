@@ -16,13 +16,13 @@ import grpc
 import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from prometheus_client.parser import text_string_to_metric_families
 
 from rice_engine import io as rio
 from service.client import GrpcClient, RestClient, RiceError
 from service.config import Settings
 from service.server import ThreadedServer
 from service.testing import fault_seed, synthetic_frame
+from helpers import metric as counter, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 STUB = "service.testing:StubRefiner"
@@ -41,19 +41,8 @@ def kw(seed=0):
     return dict(rgb=rgb, initial=initial, depth=depth, intrinsics=intr, seed=seed)
 
 
-def counter(url: str, name: str, **labels) -> float:
-    text = httpx.get(url + "/metrics").text
-    return sum(s.value for f in text_string_to_metric_families(text) for s in f.samples
-               if s.name == name and all(s.labels.get(k) == v for k, v in labels.items()))
 
 
-def wait_for(cond, timeout=10.0, step=0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,8 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from ..graph import Mask, SegGraph, crop_mask, sample_grid
+from ..graph import Mask, SegGraph, sample_grid
 from ..metrics import graph_score_target
-from ..ops.merge import touching_pairs
 
 SPLIT_PROFILES = ("uoisnet3d", "maskrcnn", "pointgroup", "ucn")
 
@@ -237,4 +236,4 @@ def candidate_graphs(root: SegGraph, gt: np.ndarray, rng: np.random.Generator, *
 
 
 __all__ = ["crop_labels", "split_target", "majority_label", "random_blob", "RandomOps", "candidate_graphs",
-           "masks_of", "crop_mask"]
+           "masks_of"]
