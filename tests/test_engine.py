@@ -335,3 +335,14 @@ def test_should_stop_cancels_the_search(refiner, scene, growing_tree):
     res = refiner.refine(frame, gt, params=RefineParams(threshold=0.0, **SMALL), should_stop=stop)
     assert res.partial and res.stats.expansions <= 1 and len(calls) == 2
     assert res.labels.max() >= 1  # still the best graph so far
+
+
+def test_masks_without_a_valid_split_are_never_split_even_at_threshold_zero(refiner, scene):
+    frame, gt = scene
+    enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
+    ctx = OpContext(enc, RefineParams(threshold=0.0, perturbations=3, **SMALL), None)
+    g = SegGraph.from_labels(gt, SMALL["min_size"])
+    props = ctx.split_proposals(g, None)
+    props.payloads = [None] * len(props.payloads)  # no mask has a valid split
+    props.scores = np.zeros(len(g.masks))
+    assert ctx.make_child(g, props, np.random.default_rng(0)) is None

@@ -187,7 +187,9 @@ class OpContext:
                 gone.add(j)
             return g.replace(m for idx, m in enumerate(masks) if idx not in gone)
 
-        drawn = draw_valid_perturbations(props.scores, p.threshold, p.perturbations, rng, lambda k: True)
+        # a mask with no valid split has score 0 and no pieces: never drawn, even at threshold 0
+        valid = (lambda k: props.payloads[k] is not None) if props.op == "split" else (lambda k: True)
+        drawn = draw_valid_perturbations(props.scores, p.threshold, p.perturbations, rng, valid)
         if not drawn:
             return None
         chosen = {k for k, _ in drawn}
