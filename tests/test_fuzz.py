@@ -18,10 +18,6 @@ import math
 import os
 import resource
 import struct
-import subprocess
-import sys
-import threading
-import time
 import zlib
 from pathlib import Path
 
@@ -40,6 +36,7 @@ from service.errors import InvalidRequest
 from service.grpc_server import Undecodable, parse_request
 from service.proto_codec import parse_request_bytes, request_parts
 from service.testing import synthetic_frame
+from helpers import ServeProcess
 
 REPO = Path(__file__).resolve().parents[1]
 N = max(1, int(os.environ.get("RICE_FUZZ_EXAMPLES", "1")))
@@ -315,51 +312,18 @@ def test_decoder_fuzz_memory_stayed_bounded() -> None:
 
 
 # --------------------------------------------------------------------------- a real server
-class Served:
+class Served(ServeProcess):
+    """The stub-engine server the hostile inputs go to, with its limits and an HTTP client."""
+
     def __init__(self) -> None:
-        cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--http-port", "0",
-               "--grpc-port", "0", "--devices", "cpu", "--workers-per-device", "1",
-               "--engine", "service.testing:StubRefiner", "--log-format", "json", "--log-level", "info",
-               "--max-payload-bytes", str(MAX_PAYLOAD), "--max-image-pixels", str(MAX_PIXELS),
-               "--max-objects", str(MAX_OBJECTS), "--heartbeat-interval-s", "0.2"]
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-        self.lines: list[str] = []
-        got = threading.Event()
-        self.ports: dict = {}
-
-        def pump():
-            for line in self.proc.stderr:
-                self.lines.append(line)
-                if '"serving"' in line:
-                    d = json.loads(line)
-                    self.ports.update(http=d["http_port"], grpc=d["grpc_port"])
-                    got.set()
-
-        threading.Thread(target=pump, daemon=True).start()
-        if not got.wait(60):
-            self.proc.kill()
-            raise AssertionError("server did not start:\n" + "".join(self.lines))
-        self.url = f"http://127.0.0.1:{self.ports['http']}"
-        self.grpc = f"127.0.0.1:{self.ports['grpc']}"
+        super().__init__(["--workers-per-device", "1", "--max-payload-bytes", str(MAX_PAYLOAD),
+                          "--max-image-pixels", str(MAX_PIXELS), "--max-objects", str(MAX_OBJECTS)])
         self.http = httpx.Client(base_url=self.url, timeout=30)
-        end = time.monotonic() + 30
-        while self.http.get("/readyz").status_code != 200 and time.monotonic() < end:
-            time.sleep(0.05)
         self.rss0_kib = self.status("VmRSS")
-
-    def status(self, key: str) -> int:
-        with open(f"/proc/{self.proc.pid}/status") as f:
-            return next(int(ln.split()[1]) for ln in f if ln.startswith(key + ":"))
 
     def close(self) -> None:
         self.http.close()
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        super().close(graceful=True)
 
 
 @pytest.fixture(scope="module")

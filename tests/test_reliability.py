@@ -13,8 +13,6 @@ import json
 import logging
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -30,7 +28,7 @@ from service.config import Settings
 from service.loadtest import LoadSpec, Outcome, Target, memory_trend, run_load
 from service.server import ThreadedServer
 from service.testing import fault_seed, synthetic_frame
-from helpers import metric, wait_for
+from helpers import ServeProcess, metric, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 STUB = "service.testing:StubRefiner"
@@ -206,47 +204,6 @@ def test_restart_backoff_doubles_resets_and_is_counted(one_worker) -> None:
 
 
 # --------------------------------------------------------------------------- a `rice serve` process: soak, SIGTERM
-class ServeProcess:
-    def __init__(self, extra: list[str]):
-        cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--http-port", "0",
-               "--grpc-port", "0", "--devices", "cpu", "--engine", STUB, "--heartbeat-interval-s", "0.2",
-               "--log-format", "json", "--log-level", "info", *extra]
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-        self.lines: list[str] = []
-        self.ports: dict = {}
-        got = threading.Event()
-
-        def pump():
-            for line in self.proc.stderr:
-                self.lines.append(line)
-                if '"serving"' in line:
-                    d = json.loads(line)
-                    self.ports.update(http=d["http_port"], grpc=d["grpc_port"])
-                    got.set()
-
-        threading.Thread(target=pump, daemon=True).start()
-        if not got.wait(60):
-            self.proc.kill()
-            raise AssertionError("server did not start:\n" + "".join(self.lines))
-        self.url = f"http://127.0.0.1:{self.ports['http']}"
-        self.grpc = f"127.0.0.1:{self.ports['grpc']}"
-        assert wait_for(lambda: httpx.get(self.url + "/readyz").status_code == 200, 30)
-
-    def logged(self) -> list[dict]:
-        out = []
-        for line in list(self.lines):
-            try:
-                out.append(json.loads(line))
-            except ValueError:
-                pass
-        return out
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-
-
 @pytest.fixture(scope="module")
 def served():
     s = ServeProcess(["--workers-per-device", "2", "--queue-size", "8", "--drain-timeout-s", "3"])
