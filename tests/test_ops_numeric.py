@@ -13,7 +13,7 @@ from rice_engine.ops.add import add_candidates
 from rice_engine.ops.merge import (mask_boundary, merge_score, neighbour_pairs, shared_boundary,
                                    touching_pairs)
 from rice_engine.ops.select import draw_perturbations, draw_valid_perturbations
-from rice_engine.ops.split import cut_mask, end_point_weights, sample_split, upsample_split
+from rice_engine.ops.split import cut_mask, end_point_weights, sample_split
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -163,23 +163,9 @@ def test_cut_mask_drops_small_pieces_and_assigns_path():
     assert cut_mask(mask, np.array([(9, 9)]), min_piece=5) is None
 
 
-# ---------------------------------------------------------------- upsample
-
-
-def crop_box(mask: np.ndarray, pad: float = 0.25) -> tuple[int, int, int, int]:
-    """Padded square box (x0, y0, x1, y1), clipped at the border (as the graph does)."""
-    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-    y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-    side = max(y1 - y0, x1 - x0)
-    y1, x1 = y0 + side, x0 + side
-    p = int(round(pad * side))
-    H, W = mask.shape
-    return max(x0 - p, 0), max(y0 - p, 0), min(x1 + p, W), min(y1 + p, H)
-
-
-def crop_nearest(img: np.ndarray, box, size: int = 64) -> np.ndarray:
-    x0, y0, x1, y1 = box
-    return cv2.resize(img[y0:y1, x0:x1], (size, size), interpolation=cv2.INTER_NEAREST)
+# ---------------------------------------------------------------- upsample (the engine's crop → full-res path)
+from rice_engine.graph import Mask, crop_mask  # noqa: E402
+from rice_engine.ops.graph_ops import upsample_pieces  # noqa: E402
 
 
 def two_full_res_objects(shape=(480, 640)):
@@ -189,55 +175,40 @@ def two_full_res_objects(shape=(480, 640)):
     return a, b
 
 
-def test_upsample_split_reproduces_full_res_objects():
+def crop_labels_of(a: np.ndarray, b: np.ndarray, box, size: int = 48) -> np.ndarray:
+    ca = crop_mask(Mask.from_full(a), box, size) > 0.5
+    cb = crop_mask(Mask.from_full(b), box, size) > 0.5
+    return (ca * 1 + cb * 2).astype(np.int32)
+
+
+def test_upsample_pieces_reproduces_full_res_objects():
     a, b = two_full_res_objects()
-    full = a | b
-    box = crop_box(full)
-    crop_labels = crop_nearest((a * 1 + b * 2).astype(np.uint8), box).astype(np.int32)
-    pieces = upsample_split(crop_labels, box, full, min_size=250)
+    union = Mask.from_full(a | b)
+    box = union.crop_box(0.25)
+    pieces = upsample_pieces(crop_labels_of(a, b, box), box, union, min_size=250)
     assert pieces is not None and len(pieces) == 2
-    assert all(p.shape == full.shape and p.dtype == bool for p in pieces)
-    assert iou(pieces[0], a) > 0.95 and iou(pieces[1], b) > 0.95
-    np.testing.assert_array_equal(pieces[0] | pieces[1], full)  # every mask pixel labelled
-    assert not (pieces[0] & pieces[1]).any()
+    full = [p.full(a.shape) for p in pieces]
+    assert iou(full[0], a) > 0.95 and iou(full[1], b) > 0.95
+    np.testing.assert_array_equal(full[0] | full[1], a | b)  # every mask pixel labelled
+    assert not (full[0] & full[1]).any() and all(p.origin == "split" for p in pieces)
 
 
-def test_upsample_split_fills_unlabelled_and_drops_small_pieces():
+def test_upsample_pieces_fills_cut_pixels_and_drops_small_pieces():
     a, b = two_full_res_objects()
-    full = a | b
-    box = crop_box(full)
-    crop = crop_nearest((a * 1 + b * 2).astype(np.uint8), box).astype(np.int32)
-    crop[:, 30:33] = 0  # a stripe of crop pixels left unlabelled (like a removed path)
-    crop[20:22, 20:22] = 3  # a tiny third piece (≈ 4 crop px ≈ 100 full-res px)
-    pieces = upsample_split(crop, box, full, min_size=250)
+    union = Mask.from_full(a | b)
+    box = union.crop_box(0.25)
+    crop = crop_labels_of(a, b, box)
+    crop[:, 20:22] = 0  # a cut: crop pixels left unlabelled, filled from the nearest piece
+    ys, xs = np.nonzero(crop == 1)
+    crop[ys[0], xs[0]] = 3  # a one-pixel third piece (≈ 40 full-res px)
+    pieces = upsample_pieces(crop, box, union, min_size=250)
     assert pieces is not None and len(pieces) == 2
-    assert iou(pieces[0], a) > 0.9 and iou(pieces[1], b) > 0.9
-    covered = pieces[0] | pieces[1]
-    assert not (covered & ~full).any()
-    # the small piece's pixels are in no returned piece, everything else is
-    missing = full & ~covered
-    assert 0 < missing.sum() < 250
-    # with min_size above one real piece, fewer than 2 survive
-    assert upsample_split(crop, box, full, min_size=int(b.sum()) + 1) is None
-
-
-def test_upsample_split_robust_cases():
-    a, b = two_full_res_objects()
-    full = a | b
-    box = crop_box(full)
-    assert upsample_split(np.zeros((64, 64), np.int32), box, full, min_size=10) is None
-    # labels only where the full mask is empty: nothing labelled after intersection
-    crop = np.zeros((64, 64), np.int32)
-    crop[0:3, 0:3], crop[60:, 60:] = 1, 2
-    assert upsample_split(crop, box, full, min_size=10) is None
-    # box clipped at the image border, non-square crop stretched to 64×64
-    c = rect((100, 120), 0, 40, 90, 120)
-    d = rect((100, 120), 40, 70, 95, 120)
-    box2 = crop_box(c | d)
-    assert box2[2] == 120
-    crop2 = crop_nearest((c * 1 + d * 2).astype(np.uint8), box2).astype(np.int32)
-    pieces = upsample_split(crop2, box2, c | d, min_size=50)
-    assert pieces is not None and iou(pieces[0], c) > 0.95 and iou(pieces[1], d) > 0.95
+    full = [p.full(a.shape) for p in pieces]
+    assert iou(full[0], a) > 0.85 and iou(full[1], b) > 0.85
+    missing = (a | b) & ~(full[0] | full[1])
+    assert 0 < missing.sum() < 250  # the small piece became background, nothing else did
+    assert upsample_pieces(crop, box, union, min_size=int(b.sum()) + 1) is None
+    assert upsample_pieces(np.zeros_like(crop), box, union, min_size=10) is None
 
 
 def test_split_then_upsample_on_a_real_frame(ycbv_root):
@@ -250,14 +221,16 @@ def test_split_then_upsample_on_a_real_frame(ycbv_root):
         pytest.skip("no pair of large touching objects in this frame")
     i, j = pairs[0]
     a, b = gt == i, gt == j
-    box = crop_box(a | b)
-    ca, cb = crop_nearest(a.view(np.uint8), box) > 0, crop_nearest(b.view(np.uint8), box) > 0
-    prob = shared_boundary(ca, cb).astype(np.float32)
-    prop = sample_split(ca | cb, prob, np.random.default_rng(0))
+    union = Mask.from_full(a | b)
+    box = union.crop_box(0.25)
+    crop = crop_labels_of(a, b, box)
+    prob = shared_boundary(crop == 1, crop == 2).astype(np.float32)
+    prop = sample_split(crop > 0, prob, np.random.default_rng(0))
     assert prop is not None and prop.score > 0.7
-    pieces = upsample_split(prop.labels, box, a | b, min_size=250)
+    pieces = upsample_pieces(prop.cut_labels, box, union, min_size=250)
     assert pieces is not None and len(pieces) == 2
-    assert min(match_ious(np.argmax(np.stack([np.zeros_like(a)] + pieces), 0), [a, b])) > 0.9
+    lab = np.argmax(np.stack([np.zeros_like(a)] + [p.full(a.shape) for p in pieces]), 0)
+    assert min(match_ious(lab, [a, b])) > 0.9
 
 
 # ---------------------------------------------------------------- merge

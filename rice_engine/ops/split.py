@@ -1,7 +1,7 @@
 """Split sampling: the numeric core of the split op (paper appendix, Algorithm "Sampling a Split").
 
-``sample_split`` works on one 64×64 crop (mask + SplitNet boundary probabilities) and
-proposes a cut; ``upsample_split`` carries the cut back to the full-resolution mask.
+``sample_split`` works on one crop (mask + SplitNet boundary probabilities) and proposes a
+cut; ``rice_engine.ops.graph_ops.upsample_pieces`` carries it back to the full-resolution mask.
 Pure numpy / OpenCV / scikit-image / scipy: the networks live elsewhere.
 
 Choices where the paper is silent (reference constants from ``anchors/rice-reference.md`` §1):
@@ -67,7 +67,7 @@ class SplitProposal:
     def cut_labels(self) -> np.ndarray:
         """int32[h, w]: ``labels`` with the path pixels set back to 0.
 
-        Passing these to ``upsample_split`` lets the full-resolution nearest fill split each
+        Passing these to ``graph_ops.upsample_pieces`` lets the full-resolution nearest fill split each
         path pixel between the pieces on either side instead of giving the whole path to one
         piece (a 1-crop-pixel shift of the cut, ≈ 3–4 px at full resolution).
         """
@@ -213,59 +213,3 @@ def sample_split(mask: np.ndarray, prob: np.ndarray, rng: np.random.Generator, *
             continue
         best = SplitProposal(labels=labels, score=score, path=path)
     return best
-
-
-def upsample_split(crop_labels: np.ndarray, box: tuple[int, int, int, int], full_mask: np.ndarray,
-                   min_size: int) -> Optional[list[np.ndarray]]:
-    """Carry a crop split back to full resolution.
-
-    crop_labels int[h, w] (0 = none, 1..k pieces); box (x0, y0, x1, y1) full-res pixels, x1/y1
-    exclusive: the region the crop was resized from (padded, possibly clipped at the border);
-    full_mask bool[H, W]. Nearest-resizes the labels to the box (pixel centres), pastes them,
-    intersects with ``full_mask`` and gives every mask pixel left unlabelled the label of the
-    nearest labelled pixel (Euclidean). Returns the pieces with ≥ ``min_size`` pixels as
-    bool[H, W] masks in label order; pixels of smaller pieces are in none of them (the caller
-    makes them background). None if fewer than 2 pieces survive or nothing is labelled.
-    """
-    crop_labels = np.asarray(crop_labels)
-    full_mask = np.asarray(full_mask, dtype=bool)
-    H, W = full_mask.shape
-    x0, y0, x1, y1 = (int(v) for v in box)
-    x0, y0 = max(x0, 0), max(y0, 0)
-    x1, y1 = min(x1, W), min(y1, H)
-    bh, bw = y1 - y0, x1 - x0
-    if bh <= 0 or bw <= 0 or crop_labels.ndim != 2 or crop_labels.size == 0:
-        return None
-    h, w = crop_labels.shape
-    rows = np.minimum(((np.arange(bh) + 0.5) * h / bh).astype(np.intp), h - 1)
-    cols = np.minimum(((np.arange(bw) + 0.5) * w / bw).astype(np.intp), w - 1)
-    resized = crop_labels[rows[:, None], cols[None, :]].astype(np.int32)
-
-    # work on the bounding box of the mask and the crop box only
-    mr = np.flatnonzero(full_mask.any(axis=1))
-    mc = np.flatnonzero(full_mask.any(axis=0))
-    if mr.size == 0:
-        return None
-    r0, r1 = min(mr[0], y0), max(mr[-1] + 1, y1)
-    c0, c1 = min(mc[0], x0), max(mc[-1] + 1, x1)
-    sub_mask = full_mask[r0:r1, c0:c1]
-    sub = np.zeros(sub_mask.shape, dtype=np.int32)
-    sub[y0 - r0:y1 - r0, x0 - c0:x1 - c0] = resized
-    sub[~sub_mask] = 0
-    labelled = sub > 0
-    if not labelled.any():
-        return None
-    holes = sub_mask & ~labelled
-    if holes.any():
-        _, (ir, ic) = ndimage.distance_transform_edt(~labelled, return_indices=True)
-        sub[holes] = sub[ir[holes], ic[holes]]
-
-    k = int(sub.max())
-    sizes = np.bincount(sub.ravel(), minlength=k + 1)
-    pieces = []
-    for lab in range(1, k + 1):
-        if sizes[lab] >= min_size:
-            m = np.zeros((H, W), dtype=bool)
-            m[r0:r1, c0:c1] = sub == lab
-            pieces.append(m)
-    return pieces if len(pieces) >= 2 else None
