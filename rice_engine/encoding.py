@@ -222,5 +222,3 @@ class FrameEncoder:
         """A scratch store for one graph in uncached mode (None in cached mode)."""
         return None if self.cache_enabled else {}
 
-    def store(self, scope: Optional[dict]) -> dict:
-        return self.entries if scope is None else scope

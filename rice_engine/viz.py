@@ -49,18 +49,6 @@ def heatmap(values: np.ndarray, rgb: Optional[np.ndarray] = None) -> np.ndarray:
     return (grey * 0.5 * (1 - a) + heat * a).astype(np.uint8)
 
 
-def depth_colour(depth: np.ndarray) -> np.ndarray:
-    d = np.nan_to_num(depth.astype(np.float32))
-    ok = d > 0
-    if not ok.any():
-        return np.zeros(d.shape + (3,), np.uint8)
-    lo, hi = np.percentile(d[ok], [2, 98])
-    v = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
-    out = cv2.cvtColor(cv2.applyColorMap((v * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS), cv2.COLOR_BGR2RGB)
-    out[~ok] = 0
-    return out
-
-
 def titled(img: np.ndarray, title: str) -> np.ndarray:
     bar = np.full((24, img.shape[1], 3), 255, np.uint8)
     cv2.putText(bar, title, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)

@@ -11,21 +11,13 @@ import numpy as np
 from .. import io
 from ..types import InputError
 from .frame_format import list_frames, read_frame
+from ..viz import label_colours
 from .perturb import simulate_initial
-
-
-def label_palette(n: int, seed: int = 7) -> np.ndarray:
-    """uint8 (n+1)×3 random bright colours; entry 0 is black."""
-    rng = np.random.default_rng(seed)
-    hsv = np.stack([rng.integers(0, 180, n + 1), rng.integers(150, 256, n + 1), rng.integers(170, 256, n + 1)], 1)
-    pal = cv2.cvtColor(hsv.astype(np.uint8)[None], cv2.COLOR_HSV2RGB)[0]
-    pal[0] = 0
-    return pal
 
 
 def colour_labels(labels: np.ndarray, rgb: Optional[np.ndarray] = None, seed: int = 7) -> np.ndarray:
     """uint16 H×W → uint8 H×W×3: random colour per id over a dimmed grey RGB, with white contours."""
-    pal = label_palette(int(labels.max()) if labels.size else 0, seed)
+    pal = label_colours(int(labels.max()) if labels.size else 0, seed)
     col = pal[labels]
     if rgb is not None:
         grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None].astype(np.float32) * 0.45
