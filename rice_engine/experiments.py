@@ -158,27 +158,29 @@ def run_ops(refiner, frames, methods, seeds, params) -> dict[str, Any]:
 def make_figures(refiner, frames, out_dir: Path, method: str = "classical", n: int = 3,
                  params: Optional[RefineParams] = None) -> dict[str, Any]:
     """Paper-style figure (initial | refined | uncertainty | ground truth) for ``n`` frames spread
-    over the set, and the sample tree of the first of them with SGS-Net and true scores."""
+    over the set, and the sample tree (SGS-Net and true scores) of the one whose search kept the
+    most graphs — the figure is there to show the search, and a root-only tree shows nothing."""
     from .viz import refinement_figure, save_rgb, tree_figure
 
     params = params or RefineParams()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     picks = [frames[int(i)] for i in np.unique(np.linspace(0, len(frames) - 1, n).round().astype(int))]
-    rows, tree_img, info = [], None, []
+    rows, trees, info = [], [], []
     for k, (name, frame, gt) in enumerate(picks):
         init = initial_segmentation(method, frame, gt, k)
-        res = refiner.refine(frame, init, params=params, keep_tree=(k == 0))
+        res = refiner.refine(frame, init, params=params, keep_tree=True)
         rows.append(refinement_figure(frame.rgb, init, res.labels, res.uncertainty, gt, width=300))
         a, b = frame_metrics(init, gt), frame_metrics(res.labels, gt)
         info.append({"frame": name, "initial_Fn@.75": a["Fn@.75"], "rice_Fn@.75": b["Fn@.75"]})
-        if k == 0:
-            tree_img = tree_figure(frame.rgb, res.tree, gt)
+        trees.append((len(res.tree.nodes), -k, frame, res.tree, gt, name))
     w = max(r.shape[1] for r in rows)
     fig = np.vstack([np.hstack([r, np.full((r.shape[0], w - r.shape[1], 3), 255, np.uint8)]) for r in rows])
     save_rgb(out_dir / "refine_examples.png", fig)
-    save_rgb(out_dir / "sample_tree.png", tree_img)
-    return {"files": [str(out_dir / "refine_examples.png"), str(out_dir / "sample_tree.png")], "frames": info}
+    _, _, frame, tree, gt, tree_frame = max(trees, key=lambda t: t[:2])
+    save_rgb(out_dir / "sample_tree.png", tree_figure(frame.rgb, tree, gt))
+    return {"files": [str(out_dir / "refine_examples.png"), str(out_dir / "sample_tree.png")], "frames": info,
+            "tree_frame": tree_frame}
 
 
 # --------------------------------------------------------------------------------------- report
@@ -231,7 +233,7 @@ def markdown(results: dict[str, Any]) -> str:
         f = results["figures"]
         lines += ["### Figures", ""] + [f"![]({Path(x).name})" for x in f["files"]] + [""]
         lines += [f"- {r['frame']}: F_n@.75 {_pct(r['initial_Fn@.75'])} → {_pct(r['rice_Fn@.75'])}" for r in f["frames"]]
-        lines.append("")
+        lines += ["", f"Sample tree: {f['tree_frame']}", ""]
     return "\n".join(lines)
 
 

@@ -55,3 +55,37 @@ def test_twenty_steps_decrease_the_loss_and_resume(tiny_dataset, tmp_path):
     r = Refiner.load(final)
     assert r.version.startswith("rice@")
     assert final.stat().st_size < 25 * 2**20
+
+
+def test_split_losses():
+    import torch
+
+    from rice_engine.train.trainer import split_loss
+
+    logits = torch.tensor([[[2.0, -1.0], [0.5, 3.0]]])
+    target = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]])
+    valid = torch.tensor([[[1.0, 1.0], [1.0, 0.0]]])  # the last pixel is outside the mask
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits[0].flatten()[:3], target[0].flatten()[:3])
+    assert torch.allclose(split_loss(logits, target, valid, "plain"), bce)
+    # balanced: the one positive pixel weighs as much as the two negatives together
+    raw = torch.nn.functional.binary_cross_entropy_with_logits(logits, target, reduction="none")[0].flatten()
+    balanced = 0.5 * raw[0] + 0.25 * (raw[1] + raw[2])
+    assert torch.allclose(split_loss(logits, target, valid, "balanced"), balanced)
+    with pytest.raises(ValueError, match="split_loss"):
+        split_loss(logits, target, valid, "focal")
+
+
+def test_split_only_updates_only_splitnet(tiny_dataset, tmp_path):
+    import torch
+
+    from rice_engine.train.trainer import TrainConfig, Trainer
+
+    cfg = TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "run"), steps1=3, steps2=0, lr=1e-2, seed=0,
+                      max_split_masks=8, max_delete_masks=8, depth_noise=False, split_loss="plain", split_only=True)
+    tr = Trainer(cfg)
+    before = {k: v.detach().clone() for k, v in tr.nets.state_dict().items()}
+    tr.run(stages=(1,))
+    after = tr.nets.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed, "nothing was trained"
+    assert all(k.startswith("split.") for k in changed), sorted(changed)[:5]

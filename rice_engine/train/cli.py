@@ -23,6 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--init", default=None, help="start from these weights")
     p.add_argument("--no-depth-noise", action="store_true", help="train without the TOD-style depth noise")
     p.add_argument("--no-modality-tuning", action="store_true", help="keep the backbone's first layers frozen")
+    p.add_argument("--split-loss", choices=("balanced", "plain"), default="balanced",
+                   help="SplitNet loss: balanced = class-weighted BCE (paper), plain = mean BCE (reference code)")
+    p.add_argument("--split-only", action="store_true",
+                   help="stage 1 trains only the SplitNet decoder (e.g. to recalibrate shipped weights with --init)")
     p.add_argument("--ship", default=None, help="copy the final weights here (e.g. rice_engine/weights/rice_v1.pt)")
     p.set_defaults(func=run)
 
@@ -32,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = TrainConfig(data=args.data, out=args.out, steps1=args.steps1, steps2=args.steps2, lr=args.lr,
                       seed=args.seed, device=args.device, threads=args.threads, init=args.init,
-                      depth_noise=not args.no_depth_noise, modality_tuning=not args.no_modality_tuning)
+                      depth_noise=not args.no_depth_noise, modality_tuning=not args.no_modality_tuning,
+                      split_loss=args.split_loss, split_only=args.split_only)
     stages = tuple(int(s) for s in args.stages.split(",") if s.strip())
     final = Trainer(cfg).run(stages)
     print(f"weights: {final}")

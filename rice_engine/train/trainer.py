@@ -58,6 +58,10 @@ class TrainConfig:
     rank_weight: float = 1.0  # RankNet term on top of the paper's BCE (the tree only compares scores)
     so_net_children: bool = True  # stage 2 also scores children the SO-Nets propose (see so_net_children)
     init: Optional[str] = None  # start from these weights (e.g. to retrain only stage 2)
+    # SplitNet pixel loss: "balanced" (paper: BCE weighted by inverse class frequency) or "plain"
+    # (mean BCE, as the reference code); see docs/method.md for the measured comparison.
+    split_loss: str = "balanced"
+    split_only: bool = False  # stage 1 updates only the SplitNet decoder (streams, DeleteNet, SGS-Net kept)
     net: dict[str, Any] = field(default_factory=dict)
 
 
@@ -200,6 +204,21 @@ def balanced_bce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
     return F.binary_cross_entropy_with_logits(logits, target, weight=w, reduction="sum")
 
 
+def plain_bce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean BCE over the valid pixels (no class weights: calibrated probabilities)."""
+    v = (valid > 0.5).float()
+    raw = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    return (raw * v).sum() / v.sum().clamp(min=1)
+
+
+def split_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, kind: str) -> torch.Tensor:
+    if kind == "balanced":
+        return balanced_bce(logits, target, valid)
+    if kind == "plain":
+        return plain_bce(logits, target, valid)
+    raise ValueError(f"split_loss must be 'balanced' or 'plain', got {kind!r}")
+
+
 # ------------------------------------------------------------------------------- trainer
 class Trainer:
     def __init__(self, cfg: TrainConfig):
@@ -251,6 +270,8 @@ class Trainer:
     # -- stage 1 -----------------------------------------------------------------------
     def stage1_params(self) -> list[torch.nn.Parameter]:
         n = self.nets
+        if self.cfg.split_only:
+            return list(n.split.parameters())
         mods = [n.adapter, n.streams, n.split, n.delete_head, n.delete]
         ps = [p for m in mods for p in m.parameters()]
         if self.cfg.modality_tuning:
@@ -285,7 +306,7 @@ class Trainer:
             tgt = torch.from_numpy(np.stack([split_target(it.mask, crop_labels(gt, it.box, s)) for it in items[:ns]]))
             valid = msk[:ns, 0]
             valid = F.max_pool2d(valid[:, None], 3, 1, 1)[:, 0]  # the mask and a 1-px rim
-            l_split = balanced_bce(logits, tgt.to(self.device), valid)
+            l_split = split_loss(logits, tgt.to(self.device), valid, cfg.split_loss)
             total = total + l_split
             losses["split"] = float(l_split.detach())
             with torch.no_grad():
@@ -301,10 +322,12 @@ class Trainer:
             total = total + l_del
             losses["delete"] = float(l_del.detach())
             losses["delete_acc"] = float(((dlog > 0) == (dt > 0.5)).float().mean())
+        losses["loss"] = float(total.detach())
+        if not total.requires_grad:  # nothing trainable in this step (e.g. split_only, no split masks)
+            return losses
         self.opt.zero_grad(set_to_none=True)
         total.backward()
         self.opt.step()
-        losses["loss"] = float(total.detach())
         return losses
 
     # -- stage 2 -----------------------------------------------------------------------
@@ -421,7 +444,7 @@ class Trainer:
     # -- loops -------------------------------------------------------------------------
     def run_stage(self, stage: int, steps: int) -> None:
         params = self.stage1_params() if stage == 1 else self.stage2_params()
-        if stage == 2:
+        if stage == 2 or self.cfg.split_only:
             for p in self.nets.parameters():
                 p.requires_grad_(False)
             for p in params:
