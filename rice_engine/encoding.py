@@ -13,6 +13,8 @@ does not depend on the other samples of its chunk.
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence, Union
@@ -124,6 +126,7 @@ class FrameEncoder:
         self.xyz[~self.valid] = 0.0
         self.entries: dict[object, Entry] = {}
         self._unions: dict[tuple[bytes, bytes], Mask] = {}
+        self._items: dict[bytes, Item] = {}
         self.hits = 0
         self.misses = 0
         self.net_time = 0.0
@@ -154,11 +157,14 @@ class FrameEncoder:
         return ("bg", g.foreground_key)
 
     def mask_item(self, m: Mask, need_split: bool) -> Item:
-        return mask_item(m, m.key, self.cfg.crop, self.cfg.padding, need_split)
+        """The crop of a mask, built once per frame (every op and graph asks for the same masks)."""
+        it = self._items.get(m.key)
+        if it is None:
+            it = self._items[m.key] = mask_item(m, m.key, self.cfg.crop, self.cfg.padding, False)
+        return dataclasses.replace(it, need_split=True) if need_split else it
 
     def pair_item(self, a: Mask, b: Mask, need_split: bool) -> Item:
-        u = self.union(a, b)
-        return mask_item(u, u.key, self.cfg.crop, self.cfg.padding, need_split)
+        return self.mask_item(self.union(a, b), need_split)
 
     def bg_item(self, g: SegGraph) -> Item:
         return bg_item(g, self.bg_key(g), self.cfg.crop)
@@ -201,17 +207,27 @@ class FrameEncoder:
             seen.add(it.key)
             todo.append(it.build() if isinstance(it, Request) else it)
         self.misses += len(todo)
+        # Items that need SplitNet maps first, so that as few chunks as possible run the decoder
+        # (a crop's encoding does not depend on its chunk-mates: see _run).
+        todo.sort(key=lambda it: not it.need_split)
         for it, e in zip(todo, self._run(todo)):
             store[it.key] = e
         return store
 
     # ------------------------------------------------------------------ graph-level helpers
-    def graph_items(self, g: SegGraph, need_split: bool = False) -> list[Request]:
+    def graph_items(self, g: SegGraph, need_split: bool = False, merge_split: bool = False) -> list[Request]:
         """Every item SGS-Net needs for graph ``g``: its masks, its edges' union masks, its background
-        (as lazy requests: nothing is cropped for what the cache already holds)."""
+        (as lazy requests: nothing is cropped for what the cache already holds).
+
+        ``need_split``: the masks get their SplitNet maps too (the split op will want them);
+        ``merge_split``: so do the unions of touching pairs (the merge op's candidates), so that
+        the merge op does not encode those unions a second time just for their maps."""
         items = [Request(m.key, need_split, lambda m=m: self.mask_item(m, need_split)) for m in g.masks]
-        items += [Request(self.pair_key(g.masks[i], g.masks[j]), False,
-                          lambda a=g.masks[i], b=g.masks[j]: self.pair_item(a, b, False)) for i, j in g.edges]
+        touching = set(g.touching) if merge_split else set()
+        for i, j in g.edges:
+            ns = (i, j) in touching
+            items.append(Request(self.pair_key(g.masks[i], g.masks[j]), ns,
+                                 lambda a=g.masks[i], b=g.masks[j], ns=ns: self.pair_item(a, b, ns)))
         items.append(Request(self.bg_key(g), False, lambda: self.bg_item(g)))
         return items
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Iterable, Optional
 
+import cv2
 import numpy as np
 
 from .ops.merge import neighbour_pairs, touching_pairs
@@ -163,7 +164,12 @@ class SegGraph:
         return cls(tuple(masks), (int(labels.shape[0]), int(labels.shape[1])), edge_distance)
 
     def replace(self, masks: Iterable[Mask]) -> "SegGraph":
-        return SegGraph(tuple(masks), self.hw, self.edge_distance)
+        """A graph of other masks over the same frame. It remembers this graph, so its edges and
+        touching pairs are derived from this graph's (if computed): pairs of masks both keep are
+        unchanged (masks are disjoint), only the new masks' neighbours are searched."""
+        child = SegGraph(tuple(masks), self.hw, self.edge_distance)
+        child._cache["parent"] = self
+        return child
 
     def __len__(self) -> int:
         return len(self.masks)
@@ -190,6 +196,9 @@ class SegGraph:
         """Undirected mask-index pairs (i < j) within ``edge_distance`` px."""
         if len(self.masks) < 2:
             return []
+        inc = self._pairs_from_parent("edges", self.edge_distance)
+        if inc is not None:
+            return inc
         return [(int(a) - 1, int(b) - 1) for a, b in neighbour_pairs(self.labels, self.edge_distance)]
 
     @cached_property
@@ -197,7 +206,43 @@ class SegGraph:
         """Undirected mask-index pairs that touch (1 px, 8-connectivity): merge candidates."""
         if len(self.masks) < 2:
             return []
+        inc = self._pairs_from_parent("touching", 1)
+        if inc is not None:
+            return inc
         return [(int(a) - 1, int(b) - 1) for a, b in touching_pairs(self.labels, 1)]
+
+    def _pairs_from_parent(self, name: str, distance: int) -> Optional[list[tuple[int, int]]]:
+        """``name`` ("edges" / "touching") from the parent graph's, or None (no parent, or the
+        parent never computed them). Same result as the full search (tested)."""
+        parent = self._cache.get("parent")
+        if parent is None or name not in parent.__dict__:
+            return None
+        index = {m.key: i for i, m in enumerate(self.masks)}
+        if len(index) != len(self.masks):
+            return None
+        pairs = set()
+        for a, b in parent.__dict__[name]:
+            i, j = index.get(parent.masks[a].key), index.get(parent.masks[b].key)
+            if i is not None and j is not None:
+                pairs.add((min(i, j), max(i, j)))
+        old = parent.keyset
+        labels = self.labels
+        h, w = self.hw
+        kernel = np.ones((2 * distance + 1, 2 * distance + 1), np.uint8)
+        for i, m in enumerate(self.masks):
+            if m.key in old:
+                continue
+            y0, x0, y1, x1 = m.box
+            r0, c0 = max(y0 - distance, 0), max(x0 - distance, 0)
+            r1, c1 = min(y1 + distance, h), min(x1 + distance, w)
+            canvas = np.zeros((r1 - r0, c1 - c0), np.uint8)
+            canvas[y0 - r0:y1 - r0, x0 - c0:x1 - c0] = m.bits
+            near = cv2.dilate(canvas, kernel).view(bool)
+            for v in np.unique(labels[r0:r1, c0:c1][near]):
+                j = int(v) - 1
+                if j >= 0 and j != i:
+                    pairs.add((min(i, j), max(i, j)))
+        return sorted(pairs)
 
     @property
     def num_nodes(self) -> int:

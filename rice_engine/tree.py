@@ -59,8 +59,15 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     src: list[int] = []
     dst: list[int] = []
     node_graph: list[int] = []
-    for gi, (g, scope) in enumerate(zip(graphs, scopes)):
-        items = enc.graph_items(g, need_split="split" in ctx.params.ops)  # nodes get their split map now
+    # Cached mode: nodes (and touching pairs' unions) get their SplitNet maps now, in the same
+    # batch, so that expanding the graph later encodes nothing again. Uncached mode re-encodes
+    # for every op anyway, so computing maps here would only add work to the baseline.
+    cached = enc.cache_enabled
+    need = dict(need_split=cached and "split" in ctx.params.ops, merge_split=cached and "merge" in ctx.params.ops)
+    per_graph = [enc.graph_items(g, **need) for g in graphs]
+    if all(s is None for s in scopes):  # cached mode: one batched encoding for all the graphs
+        enc.ensure([it for items in per_graph for it in items])
+    for gi, (g, scope, items) in enumerate(zip(graphs, scopes, per_graph)):
         store = enc.ensure(items, scope)
         base = len(v_rows)
         v_rows.append(store[enc.bg_key(g)].sgs)  # background node first
@@ -94,6 +101,10 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     enc = ctx.enc
     stats = TreeStats()
     use_sgs = p.use_sgs
+    # Uncached mode reproduces the reference implementation's work pattern as the baseline: every
+    # graph encoded from scratch, all SO-Nets run on each expanded leaf, the parent re-scored in
+    # each comparison. The results are the same as in cached mode (asserted by the tests).
+    paper_style = not enc.cache_enabled
     root_score = score_graphs(ctx, [root], [enc.new_scope()])[0] if use_sgs else 0.0
     tree = SampleTree([TreeNode(root, root_score, None, "root", 0)], stats)
     total_nodes, total_edges = root.num_nodes, root.num_edges
@@ -115,6 +126,8 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             scope = enc.new_scope()
             props: dict[str, Proposals] = {}
             available = list(ops)
+            if paper_style:  # the reference runs every SO-Net on every expanded leaf
+                props = {op: ctx.proposals(op, g, scope) for op in available}
             children: list[tuple[str, SegGraph]] = []
             seen = {g.keyset}
             for _b in range(p.branch):
@@ -140,7 +153,10 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
                 continue
             stats.expansions += 1
             if use_sgs:
-                scores = score_graphs(ctx, [c for _, c in children], [enc.new_scope() for _ in children])
+                graphs = [c for _, c in children]
+                if paper_style:  # ... and scores the parent again beside its children (same score)
+                    graphs = [g] + graphs
+                scores = score_graphs(ctx, graphs, [enc.new_scope() for _ in graphs])[len(graphs) - len(children):]
             else:
                 scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
             for (op, child), s in zip(children, scores):

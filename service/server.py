@@ -32,6 +32,22 @@ from .pool import WorkerPool
 log = logging.getLogger("rice.server")
 
 
+def listen_socket(host: str, port: int) -> socket.socket:
+    """The REST listening socket (non-blocking, backlog 2048) whose accepted connections have TCP_NODELAY.
+
+    proto=IPPROTO_TCP matters: asyncio sets TCP_NODELAY on accepted sockets only when the
+    listening socket says it is TCP. With proto 0, Nagle's algorithm held back the end of every
+    response until the client's delayed ACK (about 40 ms per REST request, measured)."""
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(fam, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # inherited by accepted sockets on Linux
+    sock.bind((host, port))
+    sock.listen(2048)
+    sock.setblocking(False)
+    return sock
+
+
 class _Uvicorn(uvicorn.Server):
     """uvicorn without its own signal handlers: :class:`RiceServer` orchestrates shutdown."""
 
@@ -63,12 +79,7 @@ class RiceServer:
         """Bind both ports, spawn the workers, start serving (readiness follows the workers)."""
         s = self.settings
         self._loop = asyncio.get_running_loop()
-        fam = socket.AF_INET6 if ":" in s.host else socket.AF_INET
-        sock = socket.socket(fam, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind((s.host, s.http_port))
-        sock.listen(2048)
-        sock.setblocking(False)
+        sock = listen_socket(s.host, s.http_port)
         self.http_port = sock.getsockname()[1]
         self.grpc_port = self.grpc.bind(s.host, s.grpc_port)
         await self.pool.start()

@@ -49,6 +49,31 @@ def test_graph_from_labels_and_adjacency(scene):
     assert u.area == 3200 and u.box == (30, 20, 70, 100)
 
 
+def test_child_adjacency_from_the_parent_equals_the_full_search():
+    """Children derive edges / touching pairs from their parent; they must equal a fresh search."""
+    from rice_engine.train.examples import RandomOps
+
+    rng = np.random.default_rng(0)
+    for trial in range(6):
+        gt = np.zeros((120, 160), np.int32)
+        for k in range(1, 9):  # random rectangles, later ones painted over earlier ones
+            y, x = rng.integers(0, 100), rng.integers(0, 140)
+            gt[y:y + rng.integers(8, 40), x:x + rng.integers(8, 40)] = k
+        root = SegGraph.from_labels(gt, 20)
+        ops = RandomOps(gt, rng, min_size=20)
+        g = root
+        for _ in range(4):
+            _ = g.edges, g.touching  # the parent has computed its pairs
+            child = ops.random_child(g)
+            if child is None:
+                break
+            fresh = SegGraph(child.masks, child.hw, child.edge_distance)
+            assert child._pairs_from_parent("edges", child.edge_distance) is not None
+            assert child.edges == fresh.edges, trial
+            assert child.touching == fresh.touching, trial
+            g = child
+
+
 def test_min_size_drops_small_masks(scene):
     _, gt = scene
     g = SegGraph.from_labels(gt, min_size=1500)

@@ -309,3 +309,25 @@ def test_errors_from_the_client_are_typed(server, frame) -> None:
         with pytest.raises(RiceError) as ei:
             c.refine(rgb, initial, depth)  # no intrinsics
     assert ei.value.status == 400 and ei.value.field == "intrinsics" and ei.value.code == "INVALID_ARGUMENT"
+
+
+def test_rest_connections_disable_nagle() -> None:
+    """Accepted REST connections must have TCP_NODELAY: without it the end of every response
+    waited for the client's delayed ACK (~40 ms per request)."""
+    import socket
+
+    from service.server import listen_socket
+
+    lsock = listen_socket("127.0.0.1", 0)
+    try:
+        client = socket.create_connection(lsock.getsockname(), timeout=5)
+        lsock.setblocking(True)
+        conn, _ = lsock.accept()
+        try:
+            assert conn.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+            assert conn.proto == socket.IPPROTO_TCP  # what asyncio checks before setting it itself
+        finally:
+            conn.close()
+            client.close()
+    finally:
+        lsock.close()
