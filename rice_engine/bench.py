@@ -156,10 +156,15 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
             r.pop("labels")
             rows.append({"objects": n, **r})
         out["sweep_objects"] = rows
+        # Tree growth: on the reference frame SGS-Net accepts only ~5 graphs whatever the budget, so
+        # the budget sweep uses a frame where many perturbations improve: 40 objects, heavily
+        # under-segmented (the pointgroup profile), K=6, so the budget decides the tree size.
+        gf, gg = bench_scene(40, 1)
+        ginit = simulate_initial(gg, "pointgroup", seed=1)
         brows = []
-        for nodes in (100, 350, 1000, 3000):
-            r = time_case(refiner, frame, initial, replace(ref, max_nodes=nodes, max_edges=5 * nodes,
-                                                             iterations=6, branch=3), max(1, repeats // 2))
+        for nodes in (100, 200, 350, 1000, 3000):
+            r = time_case(refiner, gf, ginit, replace(ref, max_nodes=nodes, max_edges=5 * nodes,
+                                                      iterations=6, branch=3), max(1, repeats // 2))
             r.pop("labels")
             brows.append({"max_nodes": nodes, "max_edges": 5 * nodes, **r})
         out["sweep_budget"] = brows
@@ -191,10 +196,11 @@ def format_report(r: dict[str, Any]) -> str:
     if "sweep_objects" in r:
         lines += ["", "objects   p50 s  graphs  crops"]
         lines += [f"{x['objects']:>7}{x['p50']:>8.3f}{x['graphs']:>8}{x['crops_encoded']:>7}" for x in r["sweep_objects"]]
-        lines += ["", "max_nodes  p50 s  graphs  crops"]
+        lines += ["", "budget sweep (40 objects, pointgroup profile, K=6)", "max_nodes  p50 s  graphs  crops"]
         lines += [f"{x['max_nodes']:>9}{x['p50']:>7.3f}{x['graphs']:>8}{x['crops_encoded']:>7}" for x in r["sweep_budget"]]
         if "graphs_exponent" in r:
-            lines.append(f"time ∝ graphs^{r['graphs_exponent']:.2f} (log-log fit over the budget sweep)")
+            lines.append(f"time ∝ graphs^{r['graphs_exponent']:.2f} (log-log fit over the budget sweep: 40 objects, "
+                         "pointgroup-profile initial segmentation, K=6)")
     lines.append(f"peak RSS {r['peak_rss_mb']:.0f} MB")
     return "\n".join(lines)
 

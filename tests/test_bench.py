@@ -1,0 +1,21 @@
+"""``rice bench`` (reference case only): runs with the shipped weights, cached and uncached agree."""
+
+from __future__ import annotations
+
+import json
+
+
+def test_bench_reference_case_cached_equals_uncached_and_is_faster(tmp_path):
+    from rice_engine.bench import format_report, run_bench
+
+    r = run_bench(repeats=1, sweep=False, threads=2)
+    ref = r["reference"]
+    assert ref["identical_labels"] is True
+    # the uncached mode re-encodes every graph: many more crops, and slower
+    assert ref["uncached"]["crops_encoded"] > 3 * ref["cached"]["crops_encoded"]
+    assert ref["speedup"] > 1.5
+    assert ref["cached"]["graphs"] == ref["uncached"]["graphs"] >= 2
+    assert r["flops"]["floor_s"] > 0 and r["flops"]["times_floor"] > 1
+    text = format_report(r)
+    assert "identical labels: True" in text
+    json.dumps(r)  # what --json writes
