@@ -14,7 +14,6 @@ does not depend on the other samples of its chunk.
 from __future__ import annotations
 
 import dataclasses
-
 import time
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence, Union
