@@ -65,10 +65,11 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     cached = enc.cache_enabled
     need = dict(need_split=cached and "split" in ctx.params.ops, merge_split=cached and "merge" in ctx.params.ops)
     per_graph = [enc.graph_items(g, **need) for g in graphs]
-    if all(s is None for s in scopes):  # cached mode: one batched encoding for all the graphs
-        enc.ensure([it for items in per_graph for it in items])
+    # Cached mode: one batched encoding for all the graphs, one shared store. Uncached: each
+    # graph is encoded into its own scope.
+    shared = enc.ensure([it for items in per_graph for it in items]) if cached else None
     for gi, (g, scope, items) in enumerate(zip(graphs, scopes, per_graph)):
-        store = enc.ensure(items, scope)
+        store = shared if shared is not None else enc.ensure(items, scope)
         base = len(v_rows)
         v_rows.append(store[enc.bg_key(g)].sgs)  # background node first
         v_rows.extend(store[m.key].sgs for m in g.masks)
