@@ -76,24 +76,33 @@ def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
-def time_case(refiner, frame: Frame, initial: np.ndarray, params: RefineParams, repeats: int) -> dict[str, Any]:
-    refiner.refine(frame, initial, params=params)  # warm-up (allocations, kernel selection)
-    totals, stages, graphs, labels = [], {s: [] for s in STAGES}, [], None
-    res = None
+def time_modes(refiner, frame: Frame, initial: np.ndarray, modes: dict[str, RefineParams],
+               repeats: int) -> dict[str, dict[str, Any]]:
+    """Time each parameter set ``repeats`` times, the modes taking turns (round r runs every
+    mode once), so that a slow spell of a shared machine falls on all of them alike."""
+    for params in modes.values():
+        refiner.refine(frame, initial, params=params)  # warm-up (allocations, kernel selection)
+    runs: dict[str, list] = {name: [] for name in modes}
     for _ in range(repeats):
-        res = refiner.refine(frame, initial, params=params)
-        totals.append(res.timings["total"])
-        for s in STAGES:
-            stages[s].append(res.timings.get(s, 0.0))
-        graphs.append(res.stats.graphs)
-        labels = res.labels
-    assert res is not None
+        for name, params in modes.items():
+            runs[name].append(refiner.refine(frame, initial, params=params))
+    return {name: _summary(results) for name, results in runs.items()}
+
+
+def time_case(refiner, frame: Frame, initial: np.ndarray, params: RefineParams, repeats: int) -> dict[str, Any]:
+    return time_modes(refiner, frame, initial, {"case": params}, repeats)["case"]
+
+
+def _summary(results: list) -> dict[str, Any]:
+    totals = [r.timings["total"] for r in results]
+    stages = {s: [r.timings.get(s, 0.0) for r in results] for s in STAGES}
     other = [t - sum(stages[s][i] for s in STAGES) for i, t in enumerate(totals)]
-    return {"p50": _pct(totals, 50), "p90": _pct(totals, 90),
+    res = results[-1]
+    return {"p50": _pct(totals, 50), "p90": _pct(totals, 90), "totals": totals,
             "stages_p50": {**{s: _pct(v, 50) for s, v in stages.items()}, "bookkeeping": _pct(other, 50)},
-            "graphs": int(np.median(graphs)), "nodes": res.stats.nodes, "edges": res.stats.edges,
-            "crops_encoded": int(res.stats.cache_misses), "accepted": res.stats.accepted,
-            "labels": labels, "score": res.score}
+            "graphs": int(np.median([r.stats.graphs for r in results])), "nodes": res.stats.nodes,
+            "edges": res.stats.edges, "crops_encoded": int(res.stats.cache_misses),
+            "accepted": res.stats.accepted, "labels": res.labels, "score": res.score}
 
 
 def count_flops(refiner, frame: Frame, crops: int) -> dict[str, float]:
@@ -139,11 +148,14 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
                                        "device": refiner.device},
                            "model_version": refiner.version, "objects": objects,
                            "initial_objects": int(len(np.unique(initial)) - 1)}
-    cached = time_case(refiner, frame, initial, ref, repeats)
-    uncached = time_case(refiner, frame, initial, replace(ref, cache=False), max(1, repeats // 2))
+    modes = time_modes(refiner, frame, initial, {"cached": ref, "uncached": replace(ref, cache=False)}, repeats)
+    cached, uncached = modes["cached"], modes["uncached"]
     identical = bool(np.array_equal(cached.pop("labels"), uncached.pop("labels")))
+    # per round: the two runs of one round are seconds apart, so their ratio is the least noisy
+    rounds = [u / c for c, u in zip(cached["totals"], uncached["totals"])]
     out["reference"] = {"cached": cached, "uncached": uncached, "identical_labels": identical,
-                        "speedup": uncached["p50"] / cached["p50"]}
+                        "speedup": uncached["p50"] / cached["p50"],
+                        "speedup_rounds": {"min": min(rounds), "median": _pct(rounds, 50), "max": max(rounds)}}
     out["flops"] = count_flops(refiner, frame, cached["crops_encoded"])
     out["flops"]["measured_s"] = cached["p50"]
     out["flops"]["times_floor"] = cached["p50"] / out["flops"]["floor_s"]
@@ -188,7 +200,9 @@ def format_report(r: dict[str, Any]) -> str:
         c = ref[mode]
         lines.append(f"{mode:<10}{c['p50']:>8.3f}{c['p90']:>8.3f}{c['graphs']:>8}{c['crops_encoded']:>7}  "
                      + " ".join(f"{c['stages_p50'][s]:>10.3f}" for s in STAGES + ("bookkeeping",)))
-    lines.append(f"cached is {ref['speedup']:.1f}× faster; identical labels: {ref['identical_labels']}")
+    sr = ref["speedup_rounds"]
+    lines.append(f"cached is {ref['speedup']:.1f}× faster (p50 over p50; per round {sr['min']:.1f}–{sr['max']:.1f}×, "
+                 f"median {sr['median']:.1f}×); identical labels: {ref['identical_labels']}")
     f = r["flops"]
     lines.append(f"FLOPs: backbone {f['backbone_flops'] / 1e9:.2f} G + {f['crops']} crops × {f['crop_flops'] / 1e6:.0f} M "
                  f"= {f['total_flops'] / 1e9:.2f} G; at the measured GEMM rate {f['gemm_flops_per_s'] / 1e9:.0f} GFLOP/s "

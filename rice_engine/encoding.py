@@ -190,28 +190,48 @@ class FrameEncoder:
         self.crops_encoded += len(items)
         return out
 
-    def ensure(self, items: Sequence[Union[Item, Request]], scratch: Optional[dict] = None) -> dict[object, Entry]:
+    def ensure(self, items: Sequence[Union[Item, Request]], scratch: Optional[dict] = None,
+               spare: Optional[Callable[[], Sequence[Sequence[Union[Item, Request]]]]] = None) -> dict[object, Entry]:
         """Entries for ``items``. Cached mode: look up / fill the frame cache. Uncached mode: encode
-        every item into ``scratch`` (a per-graph dictionary), as if the graph were new."""
+        every item into ``scratch`` (a per-graph dictionary), as if the graph were new.
+
+        ``spare()`` (cached mode only): groups of items that may be wanted later. A group is encoded
+        only if it fits in the zero-padded slots of the last chunk, which the networks compute
+        anyway, so it costs its crops and no network work; the others wait until asked for."""
         store = self.entries if self.cache_enabled else (scratch if scratch is not None else {})
-        todo: list[Item] = []
-        seen: set = set()
-        for it in items:
-            e = store.get(it.key)
-            if e is not None and (e.split is not None or not it.need_split):
-                self.hits += 1
-                continue
-            if it.key in seen:
-                continue
-            seen.add(it.key)
-            todo.append(it.build() if isinstance(it, Request) else it)
-        self.misses += len(todo)
+        todo = self._misses(items, store)
+        slack = (-len(todo)) % self.chunk
+        if spare is not None and self.cache_enabled and todo and slack:
+            taken = {it.key for it in todo}
+            for group in spare():  # whole groups only: a part of one would still need its own call
+                extra = [it for it in self._misses(group, store, count=False) if it.key not in taken]
+                if len(extra) <= slack:
+                    taken.update(it.key for it in extra)
+                    todo.extend(extra)
+                    self.misses += len(extra)
+                    slack -= len(extra)
         # Items that need SplitNet maps first, so that as few chunks as possible run the decoder
         # (a crop's encoding does not depend on its chunk-mates: see _run).
         todo.sort(key=lambda it: not it.need_split)
         for it, e in zip(todo, self._run(todo)):
             store[it.key] = e
         return store
+
+    def _misses(self, items: Sequence[Union[Item, Request]], store: dict, count: bool = True) -> list[Item]:
+        """The items ``store`` lacks (or holds without the SplitNet map they need), built, once each."""
+        todo: list[Item] = []
+        seen: set = set()
+        for it in items:
+            e = store.get(it.key)
+            if e is not None and (e.split is not None or not it.need_split):
+                self.hits += count
+                continue
+            if it.key in seen:
+                continue
+            seen.add(it.key)
+            todo.append(it.build() if isinstance(it, Request) else it)
+        self.misses += len(todo) if count else 0
+        return todo
 
     # ------------------------------------------------------------------ graph-level helpers
     def graph_items(self, g: SegGraph, need_split: bool = False, merge_split: bool = False) -> list[Request]:

@@ -132,10 +132,17 @@ def _orient(normal: np.ndarray, offset: float) -> tuple[np.ndarray, float]:
     return normal, offset
 
 
+def _plane_inliers(points: np.ndarray, normal: np.ndarray, offset: float, threshold: float) -> np.ndarray:
+    """bool N: points within ``threshold`` of the plane (in the points' precision)."""
+    d = points @ normal.astype(points.dtype) + points.dtype.type(offset)
+    return np.abs(d, out=d) < threshold
+
+
 def _lsq_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
-    """Total-least-squares plane of N×3 points: unit normal (towards camera), offset."""
-    c = points.mean(axis=0)
-    q = points - c
+    """Total-least-squares plane of N×3 points: unit normal (towards camera), offset.
+    Float32 points are centred in float64 (a table a metre away, millimetre residuals)."""
+    c = points.mean(axis=0, dtype=np.float64)
+    q = points.astype(np.float64) - c
     _, _, vt = np.linalg.svd(q.T @ q)
     n = vt[-1]
     return _orient(n, float(-n @ c))
@@ -162,18 +169,18 @@ def fit_table_plane(xyz: np.ndarray, valid: Optional[np.ndarray] = None, *, iter
     """
     xyz = np.asarray(xyz, dtype=np.float32)
     ok = _usable(xyz, valid)
-    n_valid = int(ok.sum())
+    idx = np.flatnonzero(ok)  # flat pixel indices of the valid points (row = idx // W)
+    n_valid = len(idx)
     if n_valid < max(min_points, 3):
         return None
-    h = xyz.shape[0]
-    rows_all = np.nonzero(ok)[0].astype(np.float64) / max(h - 1, 1)
-    pts_all = xyz[ok].astype(np.float64)
+    h, w = xyz.shape[:2]
+    pts_all = xyz.reshape(-1, 3)[idx]  # float32; float64 only where sums are taken (_lsq_plane)
     rng = np.random.default_rng(seed)
     if n_valid > max_points:
         sub = rng.choice(n_valid, size=max_points, replace=False)
-        pts, rows = pts_all[sub], rows_all[sub]
+        pts, rows = pts_all[sub].astype(np.float64), (idx[sub] // w).astype(np.float64) / max(h - 1, 1)
     else:
-        pts, rows = pts_all, rows_all
+        pts, rows = pts_all.astype(np.float64), (idx // w).astype(np.float64) / max(h - 1, 1)
 
     # Hypotheses from random triples, all at once.
     tri = rng.integers(0, len(pts), size=(iterations, 3))
@@ -202,12 +209,11 @@ def fit_table_plane(xyz: np.ndarray, valid: Optional[np.ndarray] = None, *, iter
     # Least-squares refinement on the inliers: on the subsample, then once on all valid points.
     for i in range(max(refine_steps, 1)):
         p = pts if i < refine_steps - 1 else pts_all
-        inl = np.abs(p @ n + off) < inlier_threshold
+        inl = _plane_inliers(p, n, off, inlier_threshold)
         if inl.sum() < 3:
             return None
         n, off = _lsq_plane(p[inl])
-    inl = np.abs(pts_all @ n + off) < inlier_threshold
-    frac = float(inl.sum()) / n_valid
+    frac = float(_plane_inliers(pts_all, n, off, inlier_threshold).sum()) / n_valid
     if frac < min_inlier_fraction:
         return None
     return Plane(normal=n.astype(np.float64), offset=float(off), inlier_fraction=frac)
@@ -243,7 +249,7 @@ def _inside_convex(points: np.ndarray, hull: np.ndarray, margin: float) -> np.nd
     return inside
 
 
-def _table_extent(xyz: np.ndarray, valid: np.ndarray, plane: Plane, threshold: float,
+def _table_extent(xyz: np.ndarray, valid: np.ndarray, plane: Plane, dist: np.ndarray, threshold: float,
                   min_component: int) -> Optional[tuple[np.ndarray, np.ndarray]]:
     """(basis 3×2, convex hull K×2) of the table's inliers in plane coordinates, or None.
 
@@ -251,7 +257,6 @@ def _table_extent(xyz: np.ndarray, valid: np.ndarray, plane: Plane, threshold: f
     of the largest, or than ``min_component``, are dropped) so that stray
     points elsewhere on the extended plane do not inflate the hull.
     """
-    dist = plane.signed_distance(xyz)
     with np.errstate(invalid="ignore"):
         inl = valid & (np.abs(dist) < threshold)
     if inl.sum() < 3:
@@ -301,16 +306,16 @@ def foreground_mask(xyz: np.ndarray, plane: Optional[Plane] = None, *, min_heigh
         plane = fit_table_plane(xyz, ok, inlier_threshold=inlier_threshold, seed=seed)
         if plane is None:
             return out
-    extent = _table_extent(xyz, ok, plane, inlier_threshold, min_component)
+    height = plane.signed_distance(xyz)
+    extent = _table_extent(xyz, ok, plane, height, inlier_threshold, min_component)
     if extent is None:
         return out
     basis, hull = extent
-    height = plane.signed_distance(xyz)
     with np.errstate(invalid="ignore"):
         cand = ok & (height >= min_height) & (height <= max_height)
     if not cand.any():
         return out
-    uv = xyz[cand].astype(np.float64) @ basis  # projection onto the plane, in plane coordinates
+    uv = xyz[cand] @ basis.astype(np.float32)  # projection onto the plane, in plane coordinates
     over = _inside_convex(uv, hull, hull_margin)
     out[cand] = over
     if min_component > 1 and out.any():

@@ -65,9 +65,10 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     cached = enc.cache_enabled
     need = dict(need_split=cached and "split" in ctx.params.ops, merge_split=cached and "merge" in ctx.params.ops)
     per_graph = [enc.graph_items(g, **need) for g in graphs]
-    # Cached mode: one batched encoding for all the graphs, one shared store. Uncached: each
-    # graph is encoded into its own scope.
-    shared = enc.ensure([it for items in per_graph for it in items]) if cached else None
+    # Cached mode: one batched encoding for all the graphs, one shared store; the Add op's crops
+    # for these graphs fill the last chunk's padding. Uncached: each graph in its own scope.
+    shared = enc.ensure([it for items in per_graph for it in items],
+                        spare=lambda: [ctx.add_items(g) for g in graphs]) if cached else None
     for gi, (g, scope, items) in enumerate(zip(graphs, scopes, per_graph)):
         store = shared if shared is not None else enc.ensure(items, scope)
         base = len(v_rows)

@@ -16,16 +16,17 @@ from typing import Optional, Sequence
 
 import cv2
 import numpy as np
-from skimage.segmentation import find_boundaries
 
 from .graph import Mask, SegGraph
+from .metrics import boundary_labels
 
 DILATION_RADIUS = 3
 
 
 def contour_map(labels: np.ndarray, radius: int = DILATION_RADIUS) -> np.ndarray:
     """bool H×W: inner boundaries of every object, dilated by a disk of ``radius`` px."""
-    b = find_boundaries(labels, connectivity=1, mode="inner", background=0) & (labels > 0)
+    # = skimage's find_boundaries(connectivity=1, mode="inner") & (labels > 0), 6× faster
+    b = boundary_labels(labels) > 0
     if radius > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
         b = cv2.dilate(b.view(np.uint8), k).astype(bool)

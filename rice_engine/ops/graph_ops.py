@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import numpy as np
 import torch
@@ -23,6 +23,9 @@ from .add import add_candidates
 from .merge import merge_score
 from .select import draw_valid_perturbations
 from .split import sample_split
+
+if TYPE_CHECKING:
+    from ..encoding import Item
 
 
 @dataclass
@@ -146,15 +149,31 @@ class OpContext:
     def delete_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
         return Proposals("delete", self._delete_probs(list(g.masks), g, scope))
 
-    def add_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
-        if self.foreground is None:
-            return Proposals("add", np.zeros(0))
+    def _add_candidates(self, g: SegGraph) -> list[Mask]:
+        """The Add op's candidate masks for ``g`` (foreground no mask covers), once per mask union."""
         key = g.foreground_key
         cands = self.add_cache.get(key)
         if cands is None:
             cands = [m for m in (Mask.from_full(c, "add") for c in
                                  add_candidates(self.foreground, g.labels, self.params.min_size)) if m is not None]
             self.add_cache[key] = cands
+        return cands
+
+    def add_items(self, g: SegGraph) -> list["Item"]:
+        """What the Add op would encode for ``g``: its candidates and the background without them
+        (offered to the encoder as spare work, see ``FrameEncoder.ensure``)."""
+        if self.foreground is None or "add" not in self.params.ops:
+            return []
+        cands = self._add_candidates(g)
+        if not cands:
+            return []
+        with_cands = g.replace(list(g.masks) + list(cands))
+        return [self.enc.mask_item(m, False) for m in cands] + [self.enc.bg_item(with_cands)]
+
+    def add_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
+        if self.foreground is None:
+            return Proposals("add", np.zeros(0))
+        cands = self._add_candidates(g)
         if not cands:
             return Proposals("add", np.zeros(0))
         with_cands = g.replace(list(g.masks) + list(cands))  # background without the candidates
