@@ -14,6 +14,9 @@ def test_bench_reference_case_cached_equals_uncached_and_is_faster(tmp_path):
     # the uncached mode re-encodes every graph: many more crops, and slower
     assert ref["uncached"]["crops_encoded"] > 3 * ref["cached"]["crops_encoded"]
     assert ref["speedup"] > 1.5
+    # one round = one cached and one uncached run, taken in turns
+    assert len(ref["cached"]["totals"]) == len(ref["uncached"]["totals"]) == 1
+    assert ref["speedup_rounds"]["min"] == ref["speedup_rounds"]["max"] > 1.5
     assert ref["cached"]["graphs"] == ref["uncached"]["graphs"] >= 2
     assert r["flops"]["floor_s"] > 0 and r["flops"]["times_floor"] > 1
     text = format_report(r)

@@ -119,6 +119,53 @@ def test_cached_and_uncached_encodings_are_identical(refiner, scene):
         assert torch.equal(e.sgs, sb[k].sgs) and torch.equal(e.delete, sb[k].delete)
 
 
+def test_spare_groups_fill_only_the_padding_of_the_last_chunk(refiner, scene):
+    frame, gt = scene
+    m0, m1, m2 = SegGraph.from_labels(gt).masks
+
+    def encoder(cache=True):
+        return FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"),
+                            cache=cache, chunk=4)
+
+    enc = encoder()
+    u01, u02, u12 = (enc.pair_item(a, b, False) for a, b in ((m0, m1), (m0, m2), (m1, m2)))
+    first = [enc.mask_item(m, False) for m in (m0, m1, m2)]  # 3 misses: one chunk of 4, 1 slot free
+    calls = []
+    run = enc._run
+    enc._run = lambda items: (calls.append(len(items)), run(items))[1]
+    store = enc.ensure(first, spare=lambda: [[u01, u02], [u12]])
+    # the 2-item group is left out whole, the 1-item group takes the free slot: still one call
+    assert calls == [4] and enc.misses == 4
+    assert u12.key in store and u01.key not in store and u02.key not in store
+    # items already in this call do not take slots
+    enc = encoder()
+    store = enc.ensure(first, spare=lambda: [[first[0], first[1], u01]])
+    assert u01.key in store and enc.misses == 4
+    # nothing to encode: no spare work either
+    enc.ensure(first, spare=lambda: [[u02]])
+    assert u02.key not in enc.entries and enc.misses == 4
+    # uncached mode ignores spares
+    assert u01.key not in encoder(cache=False).ensure(first, {}, spare=lambda: [[u01]])
+
+
+def test_refine_runs_numpy_blas_single_threaded_and_restores_it(refiner, scene, monkeypatch):
+    from threadpoolctl import threadpool_info
+
+    import rice_engine.refiner as refiner_module
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    before = blas_threads()
+    seen = []
+    real = refiner_module.build_tree
+    monkeypatch.setattr(refiner_module, "build_tree", lambda *a, **k: (seen.append(blas_threads()), real(*a, **k))[1])
+    frame, gt = scene
+    refiner.refine(frame, gt, params=RefineParams(iterations=1, **SMALL))
+    assert seen and all(n == 1 for n in seen[0])
+    assert blas_threads() == before
+
+
 def _oracle_split_context(refiner, frame, gt, union_labels):
     """Op context whose SplitNet output is replaced by the true boundary inside each crop."""
     enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
