@@ -315,7 +315,7 @@ def foreground_mask(xyz: np.ndarray, plane: Optional[Plane] = None, *, min_heigh
         cand = ok & (height >= min_height) & (height <= max_height)
     if not cand.any():
         return out
-    uv = xyz[cand] @ basis.astype(np.float32)  # projection onto the plane, in plane coordinates
+    uv = xyz[cand].astype(np.float64) @ basis  # projection onto the plane, in plane coordinates
     over = _inside_convex(uv, hull, hull_margin)
     out[cand] = over
     if min_component > 1 and out.any():
