@@ -78,8 +78,10 @@ def _pct(values: list[float], q: float) -> float:
 
 def time_modes(refiner, frame: Frame, initial: np.ndarray, modes: dict[str, RefineParams],
                repeats: int) -> dict[str, dict[str, Any]]:
-    """Time each parameter set ``repeats`` times, the modes taking turns (round r runs every
+    """Time each parameter set ``repeats`` (≥ 1) times, the modes taking turns (round r runs every
     mode once), so that a slow spell of a shared machine falls on all of them alike."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be at least 1, got {repeats}")
     for params in modes.values():
         refiner.refine(frame, initial, params=params)  # warm-up (allocations, kernel selection)
     runs: dict[str, list] = {name: [] for name in modes}
@@ -223,13 +225,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="engine latency benchmark (prints a table, writes JSON)")
     p.add_argument("--weights", default=None)
     p.add_argument("--objects", type=int, default=20)
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=_at_least_one, default=5)
     p.add_argument("--no-sweep", action="store_true", help="only the reference case")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--device", default="cpu", help="cpu, cuda:0, auto")
     p.add_argument("--threshold", type=float, default=None, help="SO-Net threshold (default: the model's)")
     p.add_argument("--json", type=Path, default=Path("bench_engine.json"))
     p.set_defaults(func=_run)
+
+
+def _at_least_one(s: str) -> int:
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional, Sequence, Union
+from typing import Callable, Iterable, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -191,19 +191,23 @@ class FrameEncoder:
         return out
 
     def ensure(self, items: Sequence[Union[Item, Request]], scratch: Optional[dict] = None,
-               spare: Optional[Callable[[], Sequence[Sequence[Union[Item, Request]]]]] = None) -> dict[object, Entry]:
+               spare: Optional[Callable[[], Iterable[Sequence[Union[Item, Request]]]]] = None) -> dict[object, Entry]:
         """Entries for ``items``. Cached mode: look up / fill the frame cache. Uncached mode: encode
         every item into ``scratch`` (a per-graph dictionary), as if the graph were new.
 
-        ``spare()`` (cached mode only): groups of items that may be wanted later. A group is encoded
-        only if it fits in the zero-padded slots of the last chunk, which the networks compute
-        anyway, so it costs its crops and no network work; the others wait until asked for."""
+        ``spare()`` (cached mode only): groups of items that may be wanted later (an iterable,
+        consumed only while free slots remain). A group is encoded only if it fits in the
+        zero-padded slots of the last chunk, which the networks compute anyway, so it costs its
+        crops and no network work; the others wait until asked for. Spare crops count as misses
+        (they are encoded crops)."""
         store = self.entries if self.cache_enabled else (scratch if scratch is not None else {})
         todo = self._misses(items, store)
         slack = (-len(todo)) % self.chunk
         if spare is not None and self.cache_enabled and todo and slack:
             taken = {it.key for it in todo}
             for group in spare():  # whole groups only: a part of one would still need its own call
+                if slack == 0:
+                    break
                 extra = [it for it in self._misses(group, store, count=False) if it.key not in taken]
                 if len(extra) <= slack:
                     taken.update(it.key for it in extra)

@@ -16,8 +16,8 @@ from typing import Callable, Optional, Union
 
 import numpy as np
 import torch
-from threadpoolctl import ThreadpoolController
 
+from .blas import single_threaded_blas
 from .encoding import FrameEncoder
 from .graph import SegGraph
 from .nets.config import NetConfig
@@ -31,24 +31,6 @@ log = logging.getLogger(__name__)
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "rice_v1.pt"
-
-
-_BLAS: Optional[ThreadpoolController] = None
-
-
-def single_threaded_blas():
-    """A context in which numpy's BLAS (OpenBLAS) runs on the calling thread only.
-
-    The engine's numpy work is small matrices (plane fits, contour statistics), which gain
-    nothing from BLAS threads; but OpenBLAS's threads busy-wait after each call and take the
-    cores from the torch call that follows (measured on the 2-core CPU: the backbone right after
-    the table-plane fit 0.112 s with 2 BLAS threads, 0.068 s with 1, the fit itself unchanged).
-    Only for the duration of a refinement: the caller's own setting comes back afterwards.
-    """
-    global _BLAS
-    if _BLAS is None:
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=1, user_api="blas")
 
 
 def resolve_device(device: str = "auto") -> torch.device:
@@ -106,19 +88,20 @@ class Refiner:
     def refine(self, frame: Frame, initial_labels: np.ndarray, foreground: Optional[np.ndarray] = None,
                params: Optional[RefineParams] = None,
                should_stop: Optional[Callable[[], bool]] = None, keep_tree: bool = False) -> RefineResult:
+        """Refine ``initial_labels`` (integer H×W, 0 = background) of ``frame``.
+
+        ``foreground`` (bool H×W) feeds the Add operation; without it the table-plane
+        foreground is estimated from the point cloud. ``should_stop()`` is polled before every
+        expansion: when it returns True the search ends and the best graph so far is returned,
+        flagged partial (as when ``params.deadline_ms`` passes). numpy's BLAS runs
+        single-threaded meanwhile (see ``rice_engine.blas``).
+        """
         with single_threaded_blas():
             return self._refine(frame, initial_labels, foreground, params, should_stop, keep_tree)
 
     def _refine(self, frame: Frame, initial_labels: np.ndarray, foreground: Optional[np.ndarray],
                 params: Optional[RefineParams], should_stop: Optional[Callable[[], bool]],
                 keep_tree: bool) -> RefineResult:
-        """Refine ``initial_labels`` (integer H×W, 0 = background) of ``frame``.
-
-        ``foreground`` (bool H×W) feeds the Add operation; without it the table-plane
-        foreground is estimated from the point cloud. ``should_stop()`` is polled before every
-        expansion: when it returns True the search ends and the best graph so far is returned,
-        flagged partial (as when ``params.deadline_ms`` passes).
-        """
         t0 = time.perf_counter()
         params = self.resolve_params(params)
         if not isinstance(frame, Frame):

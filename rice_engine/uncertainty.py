@@ -25,7 +25,7 @@ DILATION_RADIUS = 3
 
 def contour_map(labels: np.ndarray, radius: int = DILATION_RADIUS) -> np.ndarray:
     """bool H×W: inner boundaries of every object, dilated by a disk of ``radius`` px."""
-    # = skimage's find_boundaries(connectivity=1, mode="inner") & (labels > 0), 6× faster
+    # = skimage's find_boundaries(connectivity=1, mode="inner") & (labels > 0); 0.34 vs 4.3 ms at 640×480
     b = boundary_labels(labels) > 0
     if radius > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))

@@ -137,6 +137,8 @@ def test_spare_groups_fill_only_the_padding_of_the_last_chunk(refiner, scene):
     # the 2-item group is left out whole, the 1-item group takes the free slot: still one call
     assert calls == [4] and enc.misses == 4
     assert u12.key in store and u01.key not in store and u02.key not in store
+    alone = encoder().ensure([enc.pair_item(m1, m2, False)])[u12.key]  # encoded by itself
+    assert torch.equal(store[u12.key].sgs, alone.sgs) and torch.equal(store[u12.key].delete, alone.delete)
     # items already in this call do not take slots
     enc = encoder()
     store = enc.ensure(first, spare=lambda: [[first[0], first[1], u01]])
@@ -148,22 +150,77 @@ def test_spare_groups_fill_only_the_padding_of_the_last_chunk(refiner, scene):
     assert u01.key not in encoder(cache=False).ensure(first, {}, spare=lambda: [[u01]])
 
 
-def test_refine_runs_numpy_blas_single_threaded_and_restores_it(refiner, scene, monkeypatch):
+def _blas_threads() -> list[int]:
+    import numpy  # noqa: F401 - numpy's OpenBLAS must be loaded for threadpoolctl to see it
     from threadpoolctl import threadpool_info
+
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
+def test_refine_runs_numpy_blas_single_threaded_and_restores_it(refiner, scene, monkeypatch):
+    from threadpoolctl import threadpool_limits
 
     import rice_engine.refiner as refiner_module
 
-    def blas_threads():
-        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
-
-    before = blas_threads()
     seen = []
     real = refiner_module.build_tree
-    monkeypatch.setattr(refiner_module, "build_tree", lambda *a, **k: (seen.append(blas_threads()), real(*a, **k))[1])
+    monkeypatch.setattr(refiner_module, "build_tree", lambda *a, **k: (seen.append(_blas_threads()), real(*a, **k))[1])
     frame, gt = scene
-    refiner.refine(frame, gt, params=RefineParams(iterations=1, **SMALL))
-    assert seen and all(n == 1 for n in seen[0])
-    assert blas_threads() == before
+    with threadpool_limits(2, user_api="blas"):
+        before = _blas_threads()
+        assert before and all(n == 2 for n in before)
+        refiner.refine(frame, gt, params=RefineParams(iterations=1, **SMALL))
+        assert seen and seen[0] and all(n == 1 for n in seen[0])
+        assert _blas_threads() == before
+        with pytest.raises(InputError):  # a failed refinement restores it too
+            refiner.refine(frame, np.zeros_like(gt))
+        assert _blas_threads() == before
+
+
+def test_overlapping_blas_limits_set_once_and_restore_when_the_last_leaves(monkeypatch):
+    import threading
+
+    import rice_engine.blas as blas
+
+    events = []
+
+    class Limiter:
+        def restore_original_limits(self):
+            events.append("restore")
+
+    class Controller:
+        def limit(self, limits):
+            events.append(("limit", limits))
+            return Limiter()
+
+    monkeypatch.setattr(blas, "_blas_controller", lambda: Controller())
+    a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
+    during = []
+
+    def a():
+        with blas.single_threaded_blas():
+            a_in.set()
+            b_in.wait(5)
+        a_out.set()
+
+    def b():
+        a_in.wait(5)
+        with blas.single_threaded_blas():
+            b_in.set()
+            a_out.wait(5)  # A has left, B is still inside
+            during.append(list(events))
+
+    ts = [threading.Thread(target=f) for f in (a, b)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(10)
+    assert during == [[("limit", 1)]]  # one limit for both; A leaving did not restore under B
+    assert events == [("limit", 1), "restore"]
+    with pytest.raises(RuntimeError):  # an exception inside still restores
+        with blas.single_threaded_blas():
+            raise RuntimeError("boom")
+    assert events[-2:] == [("limit", 1), "restore"] and blas._active == 0
 
 
 def _oracle_split_context(refiner, frame, gt, union_labels):

@@ -86,7 +86,7 @@ class OpContext:
         self.params = params
         self.foreground = foreground
         self.split_cache: dict[bytes, Optional[tuple[float, list[Mask]]]] = {}
-        self.add_cache: dict[bytes, list[Mask]] = {}
+        self.add_cache: dict[bytes, tuple[list[Mask], SegGraph]] = {}
         self.delete_calls = 0
 
     # ----------------------------------------------------------------- split
@@ -149,34 +149,34 @@ class OpContext:
     def delete_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
         return Proposals("delete", self._delete_probs(list(g.masks), g, scope))
 
-    def _add_candidates(self, g: SegGraph) -> list[Mask]:
-        """The Add op's candidate masks for ``g`` (foreground no mask covers), once per mask union."""
+    def _add_candidates(self, g: SegGraph) -> tuple[list[Mask], SegGraph]:
+        """The Add op's candidate masks for ``g`` (foreground no mask covers) and ``g`` with them
+        added, whose background (all DeleteNet reads of it) is the same for every graph with
+        the same mask union: both computed once per union."""
         key = g.foreground_key
-        cands = self.add_cache.get(key)
-        if cands is None:
+        hit = self.add_cache.get(key)
+        if hit is None:
             cands = [m for m in (Mask.from_full(c, "add") for c in
                                  add_candidates(self.foreground, g.labels, self.params.min_size)) if m is not None]
-            self.add_cache[key] = cands
-        return cands
+            hit = self.add_cache[key] = (cands, g.replace(list(g.masks) + cands) if cands else g)
+        return hit
 
     def add_items(self, g: SegGraph) -> list["Item"]:
         """What the Add op would encode for ``g``: its candidates and the background without them
         (offered to the encoder as spare work, see ``FrameEncoder.ensure``)."""
         if self.foreground is None or "add" not in self.params.ops:
             return []
-        cands = self._add_candidates(g)
+        cands, with_cands = self._add_candidates(g)
         if not cands:
             return []
-        with_cands = g.replace(list(g.masks) + list(cands))
         return [self.enc.mask_item(m, False) for m in cands] + [self.enc.bg_item(with_cands)]
 
     def add_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
         if self.foreground is None:
             return Proposals("add", np.zeros(0))
-        cands = self._add_candidates(g)
+        cands, with_cands = self._add_candidates(g)  # background without the candidates
         if not cands:
             return Proposals("add", np.zeros(0))
-        with_cands = g.replace(list(g.masks) + list(cands))  # background without the candidates
         return Proposals("add", 1.0 - self._delete_probs(cands, with_cands, scope), list(cands))
 
     def proposals(self, op: str, g: SegGraph, scope: Optional[dict]) -> Proposals:
