@@ -150,6 +150,27 @@ def test_spare_groups_fill_only_the_padding_of_the_last_chunk(refiner, scene):
     assert u01.key not in encoder(cache=False).ensure(first, {}, spare=lambda: [[u01]])
 
 
+def test_add_crops_ride_in_the_scoring_chunk_and_score_as_uncached(refiner):
+    from rice_engine.tree import score_graphs
+
+    frame, gt = box_scene()
+    initial = np.where(gt == 3, 0, gt)  # box 3 left out: the foreground offers it to Add
+    out = {}
+    for cache in (True, False):
+        enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"),
+                           cache=cache, chunk=8)
+        ctx = OpContext(enc, RefineParams(seed=0, cache=cache, **SMALL), gt > 0)
+        g = SegGraph.from_labels(initial, SMALL["min_size"])
+        score_graphs(ctx, [g], [enc.new_scope()])
+        before = enc.misses
+        props = ctx.add_proposals(g, enc.new_scope())
+        out[cache] = (props.scores, enc.misses - before)
+    assert len(out[True][0]) == 1
+    assert out[True][1] == 0  # candidate and background came with the scoring call
+    assert out[False][1] == 2  # the reference work pattern encodes them for the op
+    assert np.array_equal(out[True][0], out[False][0])
+
+
 def _blas_threads() -> list[int]:
     import numpy  # noqa: F401 - numpy's OpenBLAS must be loaded for threadpoolctl to see it
     from threadpoolctl import threadpool_info
