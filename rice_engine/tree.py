@@ -104,8 +104,8 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     stats = TreeStats()
     use_sgs = p.use_sgs
     # Uncached mode reproduces the reference implementation's work pattern as the baseline: every
-    # graph encoded from scratch, all SO-Nets run on each expanded leaf, the parent re-scored in
-    # each comparison. The results are the same as in cached mode (asserted by the tests).
+    # graph built and encoded from scratch, all SO-Nets run on each expanded leaf, the parent
+    # re-scored in each comparison. The results are the same as in cached mode (asserted by the tests).
     paper_style = not enc.cache_enabled
     root_score = score_graphs(ctx, [root], [enc.new_scope()])[0] if use_sgs else 0.0
     tree = SampleTree([TreeNode(root, root_score, None, "root", 0)], stats)
@@ -146,6 +146,8 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
                         available.remove(op)
                 if child is None:
                     break
+                if paper_style:  # the reference rebuilds every child from scratch, neighbour search included
+                    child = SegGraph(child.masks, child.hw, child.edge_distance)
                 if child.keyset in seen or child.keyset in rejected:  # parent, sibling, or known reject
                     stats.failed += 1
                     continue
