@@ -51,8 +51,11 @@ class SampleTree:
         return int(max(range(len(self.nodes)), key=lambda i: (self.nodes[i].score, -i)))
 
 
-def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[dict]]) -> list[float]:
-    """SGS-Net scores in [0, 1] for graphs (each encoded in its own scope in uncached mode)."""
+def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[dict]],
+                 expandable: bool = True) -> list[float]:
+    """SGS-Net scores in [0, 1] for graphs (each encoded in its own scope in uncached mode).
+    ``expandable=False``: the search will never expand these graphs (they come from its last
+    iteration), so nothing is prepared for their operations."""
     enc = ctx.enc
     v_rows: list[torch.Tensor] = []
     e_rows: list[torch.Tensor] = []
@@ -63,12 +66,13 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     # batch, so that expanding the graph later encodes nothing again. Uncached mode re-encodes
     # for every op anyway, so computing maps here would only add work to the baseline.
     cached = enc.cache_enabled
-    need = dict(need_split=cached and "split" in ctx.params.ops, merge_split=cached and "merge" in ctx.params.ops)
+    prepare = cached and expandable
+    need = dict(need_split=prepare and "split" in ctx.params.ops, merge_split=prepare and "merge" in ctx.params.ops)
     per_graph = [enc.graph_items(g, **need) for g in graphs]
     # Cached mode: one batched encoding for all the graphs, one shared store; the Add op's crops
     # for these graphs fill the last chunk's padding. Uncached: each graph in its own scope.
     shared = enc.ensure([it for items in per_graph for it in items],
-                        spare=lambda: (ctx.add_items(g) for g in graphs)) if cached else None
+                        spare=(lambda: (ctx.add_items(g) for g in graphs)) if expandable else None) if cached else None
     for gi, (g, scope, items) in enumerate(zip(graphs, scopes, per_graph)):
         store = shared if shared is not None else enc.ensure(items, scope)
         base = len(v_rows)
@@ -160,7 +164,9 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
                 graphs = [c for _, c in children]
                 if paper_style:  # ... and scores the parent again beside its children (same score)
                     graphs = [g] + graphs
-                scores = score_graphs(ctx, graphs, [enc.new_scope() for _ in graphs])[len(graphs) - len(children):]
+                # children of the last iteration are never expanded: nothing to prepare for them
+                scores = score_graphs(ctx, graphs, [enc.new_scope() for _ in graphs],
+                                      expandable=_k < p.iterations - 1)[len(graphs) - len(children):]
             else:
                 scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
             for (op, child), s in zip(children, scores):

@@ -171,6 +171,21 @@ def test_add_crops_ride_in_the_scoring_chunk_and_score_as_uncached(refiner):
     assert np.array_equal(out[True][0], out[False][0])
 
 
+def test_graphs_the_search_will_not_expand_get_no_split_maps_and_the_same_score(refiner, scene):
+    from rice_engine.tree import score_graphs
+
+    frame, gt = scene
+    g = SegGraph.from_labels(gt, SMALL["min_size"])
+    out = {}
+    for expandable in (True, False):
+        enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
+        ctx = OpContext(enc, RefineParams(seed=0, **SMALL), gt > 0)
+        scores = score_graphs(ctx, [g], [None], expandable=expandable)
+        out[expandable] = (scores, [enc.entries[m.key].split is not None for m in g.masks])
+    assert all(out[True][1]) and not any(out[False][1])
+    assert out[True][0] == out[False][0]
+
+
 def _blas_threads() -> list[int]:
     import numpy  # noqa: F401 - numpy's OpenBLAS must be loaded for threadpoolctl to see it
     from threadpoolctl import threadpool_info
@@ -306,9 +321,9 @@ def growing_tree(monkeypatch):
 
     real = tree_mod.score_graphs
 
-    def jittered(ctx, graphs, scopes):
+    def jittered(ctx, graphs, scopes, **kw):
         out = []
-        for g, s in zip(graphs, real(ctx, graphs, scopes)):
+        for g, s in zip(graphs, real(ctx, graphs, scopes, **kw)):
             h = hashlib.blake2b(b"".join(sorted(g.keyset)) + bytes([ctx.params.seed % 256]), digest_size=4).digest()
             out.append(0.5 * s + 0.5 * int.from_bytes(h, "little") / 2**32)
         return out
