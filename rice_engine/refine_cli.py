@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument(f"--{name}", type=int, default=default, help=help_)
     p.add_argument("--threshold", type=float, default=None, help="SO-Net score threshold (default: the model's calibrated value)")
     p.add_argument("--deadline-ms", type=float, default=None)
-    p.add_argument("--no-cache", action="store_true", help="encode every graph from scratch (reference behaviour)")
+    p.add_argument("--no-cache", action="store_true", help="build and encode every graph from scratch (the reference work pattern; same result, slower)")
     p.set_defaults(func=run)
 
 
