@@ -22,3 +22,12 @@ def test_bench_reference_case_cached_equals_uncached_and_is_faster(tmp_path):
     text = format_report(r)
     assert "identical labels: True" in text
     json.dumps(r)  # what --json writes
+
+
+def test_bench_refuses_zero_repeats():
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "service.cli", "bench", "--repeats", "0", "--no-sweep"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "--repeats: must be at least 1, got 0" in p.stderr
