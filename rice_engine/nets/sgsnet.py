@@ -8,10 +8,12 @@ MLP heads and a fusion MLP). L Residual GraphNet Layers:
 
 then s_G = σ(φ_o([mean_i v_i, mean_ij e_ij])). Graphs are batched by
 concatenating nodes and edges with ``node_graph`` / ``edge_index`` tensors
-(plain ``index_add_``, no graph library).
+(plain ``index_add_`` on CPU, a membership matmul on CUDA; no graph library).
 """
 
 from __future__ import annotations
+
+from typing import Optional
 
 import torch
 import torch.nn as nn
@@ -30,11 +32,21 @@ def gn_mlp(sizes: list[int], groups: int, last_plain: bool = True) -> nn.Sequent
     return nn.Sequential(*layers)
 
 
-def segment_mean(x: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
-    """Mean of rows of x [M, D] grouped by index [M] into n groups (0 for empty groups)."""
-    out = x.new_zeros((n, x.shape[1]))
+def segment_mean(x: torch.Tensor, index: torch.Tensor, n: int, dense: Optional[bool] = None) -> torch.Tensor:
+    """Mean of rows of x [M, D] grouped by index [M] into n groups (0 for empty groups).
+
+    ``dense`` (default: on CUDA) multiplies x by an n×M 0/1 membership matrix instead of
+    ``index_add_``, which sums with atomics on CUDA and so is not reproducible from run to run
+    there (a score that moves in its last bits can flip an acceptance, and cached and uncached
+    runs would no longer agree). On CPU ``index_add_`` sums in order: reproducible and cheaper.
+    """
     if x.shape[0] == 0:
-        return out
+        return x.new_zeros((n, x.shape[1]))
+    if dense if dense is not None else x.is_cuda:
+        member = x.new_zeros((n, x.shape[0]))
+        member[index, torch.arange(x.shape[0], device=x.device)] = 1.0  # one 1 per column
+        return (member @ x) / member.sum(1).clamp(min=1).unsqueeze(1)
+    out = x.new_zeros((n, x.shape[1]))
     out.index_add_(0, index, x)
     cnt = x.new_zeros((n,)).index_add_(0, index, x.new_ones((x.shape[0],)))
     return out / cnt.clamp(min=1).unsqueeze(1)
