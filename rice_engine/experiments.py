@@ -134,7 +134,7 @@ def run_ranking(refiner, frames, method, seeds, params) -> dict[str, Any]:
             if len(graphs) < 2:
                 continue
             truth = np.array([graph_score_target(g.labels, gt) for g in graphs])
-            sgs = np.array(score_graphs(ctx, graphs, [None] * len(graphs)))
+            sgs = np.array(score_graphs(ctx, graphs, [None] * len(graphs), expandable=False))  # scores only
             # relevance in {0..K}: rank of each graph by its true score (best = K)
             rel = np.empty(len(graphs))
             rel[np.argsort(truth, kind="stable")] = np.arange(len(graphs))
