@@ -228,13 +228,15 @@ class FrameEncoder:
         for it in items:
             e = store.get(it.key)
             if e is not None and (e.split is not None or not it.need_split):
-                self.hits += count
+                if count:
+                    self.hits += 1
                 continue
             if it.key in seen:
                 continue
             seen.add(it.key)
             todo.append(it.build() if isinstance(it, Request) else it)
-        self.misses += len(todo) if count else 0
+        if count:
+            self.misses += len(todo)
         return todo
 
     # ------------------------------------------------------------------ graph-level helpers

@@ -176,11 +176,8 @@ def fit_table_plane(xyz: np.ndarray, valid: Optional[np.ndarray] = None, *, iter
     h, w = xyz.shape[:2]
     pts_all = xyz.reshape(-1, 3)[idx]  # float32; float64 only where sums are taken (_lsq_plane)
     rng = np.random.default_rng(seed)
-    if n_valid > max_points:
-        sub = rng.choice(n_valid, size=max_points, replace=False)
-        pts, rows = pts_all[sub].astype(np.float64), (idx[sub] // w).astype(np.float64) / max(h - 1, 1)
-    else:
-        pts, rows = pts_all.astype(np.float64), (idx // w).astype(np.float64) / max(h - 1, 1)
+    sel = rng.choice(n_valid, size=max_points, replace=False) if n_valid > max_points else slice(None)
+    pts, rows = pts_all[sel].astype(np.float64), (idx[sel] // w).astype(np.float64) / max(h - 1, 1)
 
     # Hypotheses from random triples, all at once.
     tri = rng.integers(0, len(pts), size=(iterations, 3))

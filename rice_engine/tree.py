@@ -71,8 +71,8 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     per_graph = [enc.graph_items(g, **need) for g in graphs]
     # Cached mode: one batched encoding for all the graphs, one shared store; the Add op's crops
     # for these graphs fill the last chunk's padding. Uncached: each graph in its own scope.
-    shared = enc.ensure([it for items in per_graph for it in items],
-                        spare=(lambda: (ctx.add_items(g) for g in graphs)) if expandable else None) if cached else None
+    spare = (lambda: (ctx.add_items(g) for g in graphs)) if prepare else None
+    shared = enc.ensure([it for items in per_graph for it in items], spare=spare) if cached else None
     for gi, (g, scope, items) in enumerate(zip(graphs, scopes, per_graph)):
         store = shared if shared is not None else enc.ensure(items, scope)
         base = len(v_rows)

@@ -82,7 +82,7 @@ class TreeIn(_Strict):
     iterations: Optional[Int] = Field(None, ge=0, description="K, expansion iterations (default 3; clamped)")
     branch: Optional[Int] = Field(None, ge=1, description="B, children per leaf (default 3; clamped)")
     perturbations: Optional[Int] = Field(None, ge=1, description="operations per child (default 3; clamped)")
-    threshold: Optional[Num] = Field(None, ge=0, le=1, description="SO-Net score threshold (default: the checkpoint's calibrated value; 0.9 for the shipped weights)")
+    threshold: Optional[Num] = Field(None, ge=0, le=1, description="SO-Net score threshold (default: the checkpoint's calibrated value, see its model card; 0.7 for a checkpoint without one)")
     ops: Optional[list[Literal["split", "merge", "delete", "add"]]] = Field(None, min_length=1)
     min_size: Optional[Int] = Field(None, ge=1, description="pixels; smaller pieces are dropped (default 250)")
     use_sgs: Optional[Bool] = Field(None, description="false: SO-Nets only ablation")
