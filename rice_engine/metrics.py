@@ -8,13 +8,20 @@ Matching. One Hungarian assignment maximising Σ F_ij
 (``scipy.optimize.linear_sum_assignment``), where for a pair
 P_ij = |S_i ∩ Ŝ_j| / |S_i|, R_ij = |S_i ∩ Ŝ_j| / |Ŝ_j| and F_ij is their
 harmonic mean, 2|S_i ∩ Ŝ_j| / (|S_i| + |Ŝ_j|) (0 when they do not overlap).
-An assigned pair with no common pixel is not a match (it adds nothing to any
-overlap sum and is left out of the boundary sums). The boundary metrics reuse
-this overlap assignment. Ties between optimal assignments are broken in a way
-that depends only on the masks (objects are ordered by their first pixel in
-raster order, and the solved orientation of the F matrix does not depend on
-which input is the prediction), so relabelling ids never changes a result and
-swapping prediction and ground truth exactly swaps precision and recall.
+Every assigned pair counts, as in the authors' code (``multilabel_metrics`` of
+github.com/chrisdxie/rice, the same as in chrisdxie/uois): min(N, M) pairs,
+some possibly without a common pixel. Such a pair adds nothing to the overlap
+sums, but its boundary counts are summed like any other pair's (two disjoint
+objects side by side have boundaries within tolerance of each other). The
+boundary metrics reuse this overlap assignment. Ties between optimal
+assignments are broken in a way that depends only on the masks (objects are
+ordered by their first pixel in raster order, and the solved orientation of
+the F matrix does not depend on which input is the prediction), so
+relabelling ids never changes a result and swapping prediction and ground
+truth exactly swaps precision and recall.
+Where optimal assignments tie (typically which unmatched objects are paired
+with zero F), the authors' ``munkres`` may pick another one; overlap metrics
+do not depend on the choice, boundary metrics can.
 
 Overlap (pixels):
 * ``overlap_P/R/F`` (Xie et al.): P = Σ_matched |S_i ∩ Ŝ_j| / Σ_i |S_i|,
@@ -22,17 +29,21 @@ Overlap (pixels):
 * ``overlap_Pn/Rn/Fn`` (object size normalised, the paper's OSN):
   P_n = Σ_matched P_ij / N, R_n = Σ_matched R_ij / M, F_n = Σ_matched F_ij / max(M, N).
 
-Boundary: B(S) is the set of pixels of S with a 4-neighbour inside the image
-that is not in S (the same as ``skimage.segmentation.find_boundaries(S,
-connectivity=1, mode='inner')``; the image frame is not an object boundary).
+Boundary (the authors' ``boundary_overlap`` / ``seg2bmap``): B(S) is the
+outer contour of the binary mask S as ``cv2.findContours(S, RETR_EXTERNAL,
+CHAIN_APPROX_NONE)`` traces it and ``cv2.drawContours(…, thickness=1)`` draws
+it. Equivalently (``object_boundaries``): the pixels of S with a 4-neighbour in
+the *outside* of S, the 4-connected component of the complement that reaches
+past the image frame. So the image frame is part of a boundary (OpenCV pads the
+image with zeros; a mask covering the whole image has the frame as boundary),
+rims of holes are not, and neither is a part of S nested inside a hole of S.
 The tolerance is a disk (``skimage.morphology.disk``) of radius
 ceil(0.003 × image diagonal) px, 3 px at 640×480, applied with ``cv2.dilate``.
-For a matched pair, boundary precision = |B(S_i) ∩ dilate(B(Ŝ_j))| / |B(S_i)|
+For an assigned pair, boundary precision = |B(S_i) ∩ dilate(B(Ŝ_j))| / |B(S_i)|
 and recall = |B(Ŝ_j) ∩ dilate(B(S_i))| / |B(Ŝ_j)|; ``boundary_P/R/F`` pool
-these counts over matched pairs and divide by all predicted / all ground-truth
-boundary pixels; ``boundary_Pn/Rn/Fn`` average the per-pair values as for
-overlap. A 0/0 boundary ratio (a mask covering the whole image has no
-boundary) counts as 1.
+these counts over the assigned pairs and divide by all predicted / all
+ground-truth boundary pixels; ``boundary_Pn/Rn/Fn`` average the per-pair values
+as for overlap. Every non-empty mask has boundary pixels, so no ratio is 0/0.
 
 ``F@.75`` = #{matched pairs with F_ij ≥ 0.75} / M (Ochs et al.; the fraction
 of objects segmented correctly) and ``Fn@.75`` = the same count / max(M, N),
@@ -80,7 +91,7 @@ class _Matching:
     ``pred``/``gt``: int64 H×W compact labels (0 = background, 1..N / 1..M,
     ordered by first pixel in raster order). ``inter``: int64 N×M intersection
     counts; ``pred_size``/``gt_size``: int64 N / M; ``rows``/``cols``: indices
-    (0-based) of the matched pairs, all with a positive intersection.
+    (0-based) of the min(N, M) assigned pairs (an intersection may be 0).
     """
 
     pred: np.ndarray
@@ -154,8 +165,6 @@ def _match(pred: np.ndarray, gt: np.ndarray) -> _Matching:
     if n and m:
         f = 2.0 * inter / (pred_size[:, None] + gt_size[None, :])
         rows, cols = _assign(f)
-        keep = inter[rows, cols] > 0
-        rows, cols = rows[keep], cols[keep]
     return _Matching(cp, cg, inter, pred_size, gt_size, rows, cols)
 
 
@@ -218,14 +227,16 @@ def _overlap(mt: _Matching) -> dict[str, float]:
 def boundary_tolerance(shape: tuple[int, int]) -> int:
     """Tolerance radius in pixels: ceil(0.003 × diagonal), 3 at 480×640, at least 1."""
     h, w = int(shape[0]), int(shape[1])
-    return max(1, math.ceil(BOUNDARY_TOLERANCE_FRACTION * math.hypot(h, w)))
+    # the authors' np.ceil(0.003 * np.linalg.norm(shape)), with the same rounding
+    return max(1, math.ceil(BOUNDARY_TOLERANCE_FRACTION * math.sqrt(float(h * h + w * w))))
 
 
 def boundary_labels(labels: np.ndarray) -> np.ndarray:
     """Integer H×W → same dtype H×W keeping each object's boundary pixels, 0 elsewhere.
 
     A boundary pixel belongs to an object and has a 4-neighbour (inside the
-    image) with another label.
+    image) with another label. (The contour maps of ``uncertainty``; the
+    boundary metrics use ``object_boundaries``.)
     """
     edge = np.zeros(labels.shape, dtype=bool)
     dx = labels[:, 1:] != labels[:, :-1]
@@ -237,22 +248,60 @@ def boundary_labels(labels: np.ndarray) -> np.ndarray:
     return np.where(edge, labels, 0).astype(labels.dtype, copy=False)
 
 
+def _outer_boundaries(cl: np.ndarray, k: int) -> tuple[np.ndarray, list]:
+    """Compact int64 labels (ids 1..k) → (int64 H×W of each object's outer contour pixels, bounding boxes).
+
+    Per object, within its bounding box padded by one pixel of complement: the
+    complement's 4-connected components; the one holding the padding is the
+    outside. When it is the only one (no holes, the usual case) the outside is
+    the whole complement.
+    """
+    out = np.zeros(cl.shape, dtype=np.int64)
+    boxes = ndimage.find_objects(cl, max_label=k)
+    for i, box in enumerate(boxes, 1):
+        if box is None:
+            continue
+        sub = cl[box] == i
+        comp = np.ones((sub.shape[0] + 2, sub.shape[1] + 2), dtype=np.uint8)
+        comp[1:-1, 1:-1] = ~sub
+        n_comp, lab = cv2.connectedComponents(comp, connectivity=4)
+        outside = comp.view(bool) if n_comp <= 2 else lab == lab[0, 0]
+        edge = outside[:-2, 1:-1] | outside[2:, 1:-1] | outside[1:-1, :-2] | outside[1:-1, 2:]
+        edge &= sub
+        out[box][edge] = i
+    return out, boxes
+
+
+def object_boundaries(labels: np.ndarray) -> np.ndarray:
+    """Integer H×W → same dtype H×W keeping each object's outer contour pixels, 0 elsewhere.
+
+    The boundary of the metrics (module docstring): for object k, the union of
+    what the authors' ``seg2bmap(labels == k)`` draws, i.e. the pixels of k with
+    a 4-neighbour in the outside of k (outside the image included).
+    """
+    ids = np.unique(labels)
+    ids = ids[ids != 0]
+    compact = np.searchsorted(ids, labels).astype(np.int64) + 1
+    compact[labels == 0] = 0
+    b, _ = _outer_boundaries(compact, int(ids.size))
+    return np.concatenate([np.zeros(1, ids.dtype), ids])[b].astype(labels.dtype, copy=False)
+
+
 def _boundary(mt: _Matching) -> dict[str, float]:
     n, m = mt.n, mt.m
-    bp = boundary_labels(mt.pred)
-    bg = boundary_labels(mt.gt)
+    bp, boxes_p = _outer_boundaries(mt.pred, n)
+    bg, boxes_g = _outer_boundaries(mt.gt, m)
     bp_size = np.bincount(bp.ravel(), minlength=n + 1)[1:]
     bg_size = np.bincount(bg.ravel(), minlength=m + 1)[1:]
     kernel = disk(boundary_tolerance(mt.pred.shape)).astype(np.uint8)
-    boxes_p = ndimage.find_objects(mt.pred)
-    boxes_g = ndimage.find_objects(mt.gt)
     tp_p = np.zeros(mt.rows.size)
     tp_r = np.zeros(mt.rows.size)
     for k, (i, j) in enumerate(zip(mt.rows.tolist(), mt.cols.tolist())):
         sp, sg = boxes_p[i], boxes_g[j]
+        # every boundary pixel of both objects lies in this box, so dilating inside it is exact
         box = tuple(slice(min(a.start, b.start), max(a.stop, b.stop)) for a, b in zip(sp, sg))
-        p_map = (bp[box] == i + 1).astype(np.uint8)
-        g_map = (bg[box] == j + 1).astype(np.uint8)
+        p_map = (bp[box] == i + 1).view(np.uint8)
+        g_map = (bg[box] == j + 1).view(np.uint8)
         tp_p[k] = np.count_nonzero(p_map & cv2.dilate(g_map, kernel))
         tp_r[k] = np.count_nonzero(g_map & cv2.dilate(p_map, kernel))
     den_p = bp_size[mt.rows].astype(np.float64)

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.optimize import linear_sum_assignment
+from skimage.morphology import disk
 from skimage.segmentation import find_boundaries
+
+from rice_engine.data.loaders import read_label_png
 
 from rice_engine.metrics import (
     METRIC_KEYS,
@@ -17,6 +23,7 @@ from rice_engine.metrics import (
     dataset_metrics,
     frame_metrics,
     graph_score_target,
+    object_boundaries,
     overlap_metrics,
 )
 from rice_engine.types import InputError
@@ -106,13 +113,13 @@ def test_false_positive() -> None:
     # Pred: A, B and C = rows 0-1, cols 8-9 (4 px in the image corner, overlapping nothing).
     # Overlap: P = 32/36 = 8/9, R = 1, F = 16/17; P_n = 2/3, R_n = 1, F_n = 2/3;
     #   F@.75 = 2/2 (false positives are not penalised), F_n@.75 = 2/3.
-    # Boundary: C's corner pixel (0,9) has no 4-neighbour outside C inside the image,
-    #   so |B(C)| = 3: P = 24/27 = 8/9, R = 1, F = 16/17; P_n = 2/3, R_n = 1, F_n = 2/3.
+    # Boundary: the image frame counts as outside (the authors' seg2bmap), so all 4 px of C
+    #   are boundary: P = 24/28 = 6/7, R = 1, F = 12/13; P_n = 2/3, R_n = 1, F_n = 2/3.
     pred = paint((1, (1, 4, 1, 4)), (2, (5, 8, 5, 8)), (3, (0, 1, 8, 9)))
     check(frame_metrics(pred, GT), {
         "overlap_P": 8 / 9, "overlap_R": 1, "overlap_F": 16 / 17,
         "overlap_Pn": 2 / 3, "overlap_Rn": 1, "overlap_Fn": 2 / 3,
-        "boundary_P": 8 / 9, "boundary_R": 1, "boundary_F": 16 / 17,
+        "boundary_P": 6 / 7, "boundary_R": 1, "boundary_F": 12 / 13,
         "boundary_Pn": 2 / 3, "boundary_Rn": 1, "boundary_Fn": 2 / 3,
         "F@.75": 1, "Fn@.75": 2 / 3,
     })
@@ -161,20 +168,31 @@ def test_edge_cases() -> None:
     assert graph_score_target(empty, empty) == 1.0
 
 
-def test_no_overlap_is_not_a_match() -> None:
-    # Pred and GT objects side by side, touching but disjoint: F = 0 everywhere, and the
-    # boundary sums stay 0 although the boundaries are within tolerance of each other.
+def test_assigned_pair_without_overlap_counts_for_boundary() -> None:
+    # Pred and GT objects side by side, touching but disjoint. The assignment pairs them
+    # (F = 0); as in the authors' code their boundary counts are summed anyway: the 4 px of
+    # each ring along the shared edge (GT col 4, pred col 5) are within 1 px of the other ring.
     gt = paint((1, (1, 4, 1, 4)))
     pred = paint((2, (1, 4, 5, 8)))
-    m = frame_metrics(pred, gt)
-    assert m["overlap_F"] == 0.0 and m["boundary_P"] == 0.0 and m["boundary_Fn"] == 0.0
+    check(frame_metrics(pred, gt), {
+        "overlap_P": 0, "overlap_R": 0, "overlap_F": 0, "overlap_Fn": 0,
+        "boundary_P": 1 / 3, "boundary_R": 1 / 3, "boundary_F": 1 / 3,
+        "boundary_Pn": 1 / 3, "boundary_Rn": 1 / 3, "boundary_Fn": 1 / 3,
+        "F@.75": 0, "Fn@.75": 0,
+    })
 
 
-def test_whole_image_mask_has_no_boundary() -> None:
+def test_image_frame_is_a_boundary() -> None:
     full = np.ones((10, 10), np.uint16)
     assert frame_metrics(full, full) == dict.fromkeys(METRIC_KEYS, 1.0)
-    m = frame_metrics(full, GT)  # boundary precision 0/0 → 1, recall 0
-    assert m["boundary_Pn"] == 1.0 and m["boundary_Rn"] == 0.0
+    # The whole-image mask's boundary is the 36-px frame. Matched with A (or B, symmetric):
+    # frame pixels within 1 px of A's ring: row 0 and col 0 next to A, 8 → P = 8/36;
+    # A's ring pixels next to the frame: its top row and left column, 7 → R_ij = 7/12.
+    m = frame_metrics(full, GT)
+    f_ij = 2 * (2 / 9) * (7 / 12) / (2 / 9 + 7 / 12)
+    check(m, {"boundary_P": 2 / 9, "boundary_R": 7 / 24, "boundary_Pn": 2 / 9, "boundary_Rn": 7 / 24,
+              "boundary_Fn": f_ij / 2})
+    assert np.array_equal(object_boundaries(full) > 0, np.pad(np.zeros((8, 8), bool), 1, constant_values=True))
 
 
 def test_bad_input() -> None:
@@ -306,3 +324,199 @@ def test_boundary_matches_skimage(labels: np.ndarray) -> None:
             mask = labels == i
             want = find_boundaries(mask, connectivity=1, mode="inner") & mask
             assert np.array_equal(b == i, want)
+
+
+# --------------------------------------------------------------------------- the authors' evaluation
+# An independent, deliberately plain re-statement of the authors' evaluation
+# (``multilabel_metrics``, ``boundary_overlap`` and ``seg2bmap`` in src/evaluation.py and
+# src/util/utilities.py of github.com/chrisdxie/uois; the same in chrisdxie/rice): one binary
+# mask at a time on the whole image, boundaries drawn from cv2's outer contours, the tolerance
+# disk dilated over the whole image, and every optimal assignment enumerated (the authors'
+# munkres picks one of them; which one is an implementation detail). Their objects are the ids
+# ≥ 2 (0 background, 1 table); ours are all non-zero ids. F@.75 is counted with ≥ (the paper;
+# the authors' code uses >, a documented departure).
+def ref_seg2bmap(mask: np.ndarray) -> np.ndarray:
+    """uint8 H×W: the 1-px outer contours of a binary mask, drawn as the authors draw them."""
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return cv2.drawContours(np.zeros(mask.shape, np.uint8), contours, -1, 1, 1)
+
+
+def ref_optimal_assignments(f: np.ndarray) -> list[list[tuple[int, int]]]:
+    """Every assignment of the smaller side of ``f`` (rows × cols) that maximises Σ f, as (row, col) lists."""
+    flip = f.shape[0] > f.shape[1]
+    g = f.T if flip else f
+    r, c = linear_sum_assignment(g, maximize=True)
+    best = g[r, c].sum()
+    row_max = g.max(axis=1)
+    found: list[list[tuple[int, int]]] = []
+
+    def walk(row: int, used: set, total: float, pairs: list) -> None:
+        if total + row_max[row:].sum() < best - 1e-9:
+            return
+        if row == g.shape[0]:
+            found.append([(b, a) if flip else (a, b) for a, b in pairs])
+            return
+        for col in range(g.shape[1]):
+            if col not in used:
+                walk(row + 1, used | {col}, total + g[row, col], pairs + [(row, col)])
+
+    walk(0, set(), 0.0, [])
+    return found
+
+
+def reference_metrics(pred: np.ndarray, gt: np.ndarray) -> list[dict[str, float]]:
+    """The authors' metrics of (pred, gt), one dict per optimal assignment."""
+    labels_gt = [i for i in np.unique(gt) if i != 0]
+    labels_pred = [j for j in np.unique(pred) if j != 0]
+    m, n = len(labels_gt), len(labels_pred)
+    if n == 0 or m == 0:
+        p, r, f = (1.0, 1.0, 1.0) if n == m else (1.0, 0.0, 0.0) if n == 0 else (0.0, 1.0, 0.0)
+        row = {}
+        for kind in ("overlap", "boundary"):
+            for s in ("", "n"):
+                row.update({f"{kind}_P{s}": p, f"{kind}_R{s}": r, f"{kind}_F{s}": f})
+        row["F@.75"] = row["Fn@.75"] = 1.0 if n == m else 0.0
+        return [row]
+    radius = np.ceil(0.003 * np.linalg.norm(gt.shape))
+    se = disk(radius)
+    gt_masks = [gt == i for i in labels_gt]
+    pred_masks = [pred == j for j in labels_pred]
+    gt_b = [ref_seg2bmap(x) for x in gt_masks]
+    pred_b = [ref_seg2bmap(x) for x in pred_masks]
+    gt_dil = [cv2.dilate(b, se, iterations=1) for b in gt_b]
+    pred_dil = [cv2.dilate(b, se, iterations=1) for b in pred_b]
+    gt_bcount = [int(b.sum()) for b in gt_b]
+    pred_bcount = [int(b.sum()) for b in pred_b]
+    tp, size_sum, obj_p, obj_r, obj_f = (np.zeros((m, n)) for _ in range(5))
+    b_tp_p, b_tp_r, b_p, b_r, b_f = (np.zeros((m, n)) for _ in range(5))
+    for i in range(m):
+        for j in range(n):
+            tp[i, j] = np.count_nonzero(pred_masks[j] & gt_masks[i])
+            size_sum[i, j] = np.count_nonzero(pred_masks[j]) + np.count_nonzero(gt_masks[i])
+            obj_p[i, j] = tp[i, j] / np.count_nonzero(pred_masks[j])
+            obj_r[i, j] = tp[i, j] / np.count_nonzero(gt_masks[i])
+            s = obj_p[i, j] + obj_r[i, j]
+            obj_f[i, j] = 2 * obj_p[i, j] * obj_r[i, j] / s if s else 0.0
+            b_tp_p[i, j] = np.sum(np.logical_and(pred_b[j], gt_dil[i]))
+            b_tp_r[i, j] = np.sum(np.logical_and(gt_b[i], pred_dil[j]))
+            b_p[i, j] = b_tp_p[i, j] / pred_bcount[j]
+            b_r[i, j] = b_tp_r[i, j] / gt_bcount[i]
+            s = b_p[i, j] + b_r[i, j]
+            b_f[i, j] = 2 * b_p[i, j] * b_r[i, j] / s if s else 0.0
+    out = []
+    for assignment in ref_optimal_assignments(obj_f):
+        idx = tuple(np.array(assignment).T)
+        prec = tp[idx].sum() / np.count_nonzero(pred)
+        rec = tp[idx].sum() / np.count_nonzero(gt)
+        bprec = b_tp_p[idx].sum() / sum(pred_bcount)
+        brec = b_tp_r[idx].sum() / sum(gt_bcount)
+        detected = int(np.count_nonzero(8 * tp[idx] >= 3 * size_sum[idx]))
+        out.append({
+            "overlap_P": prec, "overlap_R": rec,
+            "overlap_F": 2 * prec * rec / (prec + rec) if prec + rec else 0.0,
+            "boundary_P": bprec, "boundary_R": brec,
+            "boundary_F": 2 * bprec * brec / (bprec + brec) if bprec + brec else 0.0,
+            "overlap_Pn": obj_p[idx].sum() / n, "overlap_Rn": obj_r[idx].sum() / m,
+            "overlap_Fn": obj_f[idx].sum() / max(n, m),
+            "boundary_Pn": b_p[idx].sum() / n, "boundary_Rn": b_r[idx].sum() / m,
+            "boundary_Fn": b_f[idx].sum() / max(n, m),
+            "F@.75": detected / m, "Fn@.75": detected / max(n, m),
+        })
+    return out
+
+
+def assert_equals_reference(pred: np.ndarray, gt: np.ndarray) -> None:
+    got = frame_metrics(pred, gt)
+    refs = reference_metrics(pred, gt)
+    gaps = [max(abs(got[k] - ref[k]) for k in METRIC_KEYS) for ref in refs]
+    assert min(gaps) <= 1e-9, (got, refs)
+
+
+@st.composite
+def noise_labels(draw, shape: tuple[int, int]) -> np.ndarray:
+    """Pixel-wise random ids from a small set: thin, diagonal and nested shapes, holes, frame contact."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    ids = rng.choice(np.arange(0, 200), size=draw(st.integers(1, 4)), replace=False)
+    a = ids[rng.integers(0, ids.size, size=shape)].astype(np.uint16)
+    if draw(st.booleans()):  # blockier: repeat each pixel 2×2
+        a = np.kron(a, np.ones((2, 2), np.uint16))[:shape[0], :shape[1]]
+    return a
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.tuples(st.integers(1, 14), st.integers(1, 14)).flatmap(
+    lambda shape: st.one_of(label_images(shape), noise_labels(shape)) if min(shape) >= 3 else noise_labels(shape)))
+def test_object_boundaries_are_seg2bmap(labels: np.ndarray) -> None:
+    b = object_boundaries(labels)
+    assert b.dtype == labels.dtype
+    for i in np.unique(labels):
+        if i:
+            assert np.array_equal(b == i, ref_seg2bmap(labels == i) > 0), i
+    assert not b[labels == 0].any()
+
+
+@st.composite
+def noise_pairs(draw) -> tuple[np.ndarray, np.ndarray]:
+    shape = (draw(st.integers(3, 12)), draw(st.integers(3, 12)))
+    return draw(noise_labels(shape)), draw(st.one_of(noise_labels(shape), label_images(shape)))
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.one_of(pairs(), noise_pairs()))
+def test_equals_authors_evaluation_on_random_labels(pair) -> None:
+    pred, gt = pair
+    assert_equals_reference(pred, gt)
+    assert_equals_reference(gt, pred)
+
+
+def test_equals_authors_evaluation_at_full_resolution() -> None:
+    # 480×640 (3-px disk), objects touching the frame and each other, one with a hole
+    # holding another object, one missed and one false positive beside it (an assigned pair
+    # with no overlap but boundaries within tolerance).
+    gt = np.zeros((480, 640), np.uint16)
+    gt[0:120, 0:200] = 3
+    gt[100:300, 180:400] = 5
+    gt[150:250, 230:350] = 0  # a hole in 5 ...
+    gt[180:220, 260:320] = 7  # ... holding object 7
+    gt[350:480, 500:640] = 9
+    gt[300:340, 50:90] = 11
+    pred = np.zeros_like(gt)
+    pred[2:118, 3:203] = 1
+    pred[104:296, 183:397] = 2
+    pred[183:217, 262:318] = 2  # merged with the inner object
+    pred[352:480, 497:640] = 4
+    pred[300:340, 92:130] = 6  # false positive right of the missed object 11
+    assert_equals_reference(pred, gt)
+    assert_equals_reference(gt, pred)
+
+
+def perturbed(gt: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A prediction from a GT label image: objects eroded, dilated or shifted; one dropped, one spurious blob."""
+    out = np.zeros_like(gt)
+    ids = [i for i in np.unique(gt) if i]
+    for i in ids:
+        m = (gt == i).astype(np.uint8)
+        kind = rng.integers(0, 4)
+        if kind == 1:
+            m = cv2.erode(m, np.ones((5, 5), np.uint8))
+        elif kind == 2:
+            m = cv2.dilate(m, np.ones((3, 3), np.uint8))
+        elif kind == 3:
+            m = np.roll(m, tuple(rng.integers(-4, 5, 2)), (0, 1))
+        out[m > 0] = i + 100
+    if len(ids) > 1:
+        out[out == rng.choice(ids) + 100] = 0
+    ys, xs = np.nonzero(gt == rng.choice(ids))
+    y, x = int(ys.max()), int(xs[ys.argmax()])  # a blob just below the lowest pixel of some object
+    out[y + 1:y + 25, max(0, x - 15):x + 15] = 250
+    return out
+
+
+def test_equals_authors_evaluation_on_real_frames(ycbv_root: Path) -> None:
+    rng = np.random.default_rng(0)
+    paths = sorted(ycbv_root.glob("*/*-label.png"))
+    assert paths
+    for path in paths:
+        gt = read_label_png(path)
+        pred = perturbed(gt, rng)
+        assert_equals_reference(pred, gt)
