@@ -4,12 +4,13 @@ The engine is numpy in, numpy out. ``Refiner`` (which imports torch) is loaded
 lazily so that light users of the types (the API process) stay light.
 """
 
-from .types import ALL_OPS, Frame, InputError, Intrinsics, ObjectInfo, RefineParams, RefineResult, TreeStats
+from .types import (ALL_OPS, Frame, InputError, Intrinsics, MissedRegion, ObjectInfo, RefineParams, RefineResult,
+                    ScoredObject, ScoreResult, TreeStats)
 
 __version__ = "0.1.0"
 
-__all__ = ["Frame", "Intrinsics", "InputError", "ObjectInfo", "Refiner", "RefineParams", "RefineResult",
-           "TreeStats", "ALL_OPS", "__version__"]
+__all__ = ["Frame", "Intrinsics", "InputError", "MissedRegion", "ObjectInfo", "Refiner", "RefineParams",
+           "RefineResult", "ScoredObject", "ScoreResult", "TreeStats", "ALL_OPS", "__version__"]
 
 
 def __getattr__(name: str):

@@ -33,6 +33,7 @@ class Entry:
     sgs: torch.Tensor  # [d] SGS-Net embedding
     split: Optional[np.ndarray] = None  # float32 [s, s] boundary probability × mask crop
     box: Optional[tuple[float, float, float, float]] = None  # crop box (x0, y0, x1, y1)
+    pooled: Optional[tuple[torch.Tensor, ...]] = None  # the streams' pooled features (keep_pooled: training)
 
 
 @dataclass(frozen=True)
@@ -113,8 +114,9 @@ def crop_tensors(features: list[torch.Tensor], xyz: np.ndarray, items: Sequence[
 
 class FrameEncoder:
     def __init__(self, nets: RiceNets, rgb: np.ndarray, xyz: np.ndarray, *, device: torch.device,
-                 cache: bool = True, chunk: int = 16):
+                 cache: bool = True, chunk: int = 16, keep_pooled: bool = False):
         self.nets = nets
+        self.keep_pooled = keep_pooled  # SGS-Net training reads the frozen streams' features from here
         self.cfg = nets.cfg
         self.device = device
         self.cache_enabled = cache
@@ -179,13 +181,14 @@ class FrameEncoder:
                 feat, xyz, msk = crop_tensors(self.features, self.xyz, part, self.hw, self.cfg.crop,
                                               self.offsets, pad_to=self.chunk)
                 need_split = any(it.need_split for it in part)
-                res = self.nets.encode(feat, xyz, msk, need_split=need_split)
+                res = self.nets.encode(feat, xyz, msk, need_split=need_split, keep_pooled=self.keep_pooled)
                 prob = torch.sigmoid(res["split"][:, 0]).cpu().numpy() if need_split else None
                 dele = res["delete"].cpu()
                 sgs = res["sgs"].cpu()
                 for i, it in enumerate(part):
                     split = (prob[i] * it.mask).astype(np.float32) if (prob is not None and it.need_split) else None
-                    out.append(Entry(dele[i], sgs[i], split, it.box))
+                    pooled = tuple(f[i] for f in res["pooled"]) if self.keep_pooled else None
+                    out.append(Entry(dele[i], sgs[i], split, it.box, pooled))
         self.net_time += time.perf_counter() - t
         self.crops_encoded += len(items)
         return out

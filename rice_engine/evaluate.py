@@ -40,6 +40,7 @@ import numpy as np
 
 from .data.frame_format import META
 from .data.loaders import read_label_png
+from .types import RefineParams
 from .metrics import METRIC_KEYS, frame_metrics, mean_metrics
 from .types import InputError
 
@@ -247,17 +248,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, default=None, metavar="OUT.json", help="also write per-frame and mean metrics")
     g = p.add_argument_group("experiments (instead of PRED_DIR GT_DIR): the paper's experiments on a labelled dataset")
     g.add_argument("--experiment", default=None, metavar="NAMES",
-                   help="comma-separated subset of sota,ablation,ranking,ops, or 'all'")
+                   help="comma-separated subset of sota,ablation,ranking,ops,figures,prefers-truth,cut-depth, or 'all'")
     g.add_argument("--data", default=None, help="labelled frames (our format, ycbv, ocid, osd)")
     g.add_argument("--format", default="auto", help="dataset format of --data (default: auto)")
     g.add_argument("--methods", default="uoisnet3d,ucn,maskrcnn,pointgroup,classical",
-                   help="initial methods: simulated profiles and/or 'classical'")
+                   help="initial methods: simulated profiles, 'classical' and/or 'truth' (the labels themselves)")
     g.add_argument("--seeds", type=int, default=5, help="RICE runs per method (default 5)")
     g.add_argument("--limit", type=int, default=None, help="use at most this many frames (spread over the set)")
     g.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
     g.add_argument("--device", default="auto")
     g.add_argument("--md", type=Path, default=None, help="also write the tables as Markdown")
     g.add_argument("--figures-dir", default="docs", help="where --experiment figures writes its pictures")
+    g.add_argument("--foreground", choices=("estimate", "labels"), default="estimate",
+                   help="the Add op's foreground: estimate = the engine's table-plane estimate (as with no "
+                        "foreground given), labels = the labelled objects' region dilated by 7 px")
+    g.add_argument("--threshold", type=float, default=None, help="SO-Net threshold (default: the checkpoint's)")
+    g.add_argument("--margin", type=float, default=None,
+                   help="how far a child must score above its parent (default: the checkpoint's)")
+    g.add_argument("--min-cut-step", type=float, default=None,
+                   help="metres: a split needs this surface step along its cut (default: the checkpoint's; 0 = off)")
     p.set_defaults(func=_run)
 
 
@@ -272,7 +281,9 @@ def _run_experiments(args: argparse.Namespace) -> int:
         return 2
     out = run_experiments(names, args.data, args.format, weights=args.weights,
                           methods=[m.strip() for m in args.methods.split(",") if m.strip()],
-                          seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=args.figures_dir)
+                          seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=args.figures_dir,
+                          foreground=args.foreground, params=RefineParams(threshold=args.threshold, margin=args.margin,
+                                                                    min_cut_step=args.min_cut_step))
     md = markdown(out)
     print(md)
     if args.json is not None:

@@ -321,3 +321,34 @@ def foreground_mask(xyz: np.ndarray, plane: Optional[Plane] = None, *, min_heigh
         big[0] = False
         out = big[comp]
     return out
+
+
+# --------------------------------------------------------------------------- surfaces across a cut
+def cut_discontinuity(xyz: np.ndarray, a: np.ndarray, b: np.ndarray, band: int = 6,
+                      min_points: int = 20) -> Optional[float]:
+    """How far apart, in metres, the surfaces on the two sides of a cut between masks ``a`` and
+    ``b`` (bool H×W, disjoint, touching) lie: the median distance of each side's points near the
+    cut to the plane fitted to the other side's points near the cut, the larger of the two.
+
+    A cut along a printed edge has one smooth surface on both sides (a few mm, the sensor's
+    noise); a cut between two objects has a depth step or a crease (a surface-normal change).
+    None when either side has fewer than ``min_points`` valid points within ``band`` px.
+    """
+    k = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+    ys, xs = np.nonzero(a | b)
+    if ys.size == 0:
+        return None
+    sl = (slice(max(ys.min() - band, 0), ys.max() + band + 1), slice(max(xs.min() - band, 0), xs.max() + band + 1))
+    a, b, xyz = np.ascontiguousarray(a[sl]), np.ascontiguousarray(b[sl]), xyz[sl]
+    valid = np.isfinite(xyz).all(axis=2) & (xyz[..., 2] > 0)
+    near_b = cv2.dilate(b.view(np.uint8), k).view(bool)
+    near_a = cv2.dilate(a.view(np.uint8), k).view(bool)
+    pa = xyz[a & near_b & valid].astype(np.float64)
+    pb = xyz[b & near_a & valid].astype(np.float64)
+    if len(pa) < min_points or len(pb) < min_points:
+        return None
+    out = 0.0
+    for p, q in ((pa, pb), (pb, pa)):
+        normal, offset = _lsq_plane(p)
+        out = max(out, float(np.median(np.abs(q @ normal + offset))))
+    return out

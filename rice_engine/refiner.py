@@ -3,6 +3,7 @@
     from rice_engine import Frame, Intrinsics, Refiner, RefineParams
     r = Refiner.load()                       # shipped weights, GPU if present
     res = r.refine(frame, initial_labels)    # RefineResult
+    q = r.assess(frame, labels)              # ScoreResult: SGS-Net's quality estimate, keep per mask
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from .nets.config import NetConfig
 from .nets.model import RiceNets, load_checkpoint
 from .ops.graph_ops import OpContext
 from .tree import build_tree
-from .types import Frame, InputError, ObjectInfo, RefineParams, RefineResult, validate_labels
+from .types import (Frame, InputError, MissedRegion, ObjectInfo, RefineParams, RefineResult, ScoredObject, ScoreResult,
+                    validate_labels)
 from .uncertainty import contour_statistics, object_confidence
 
 log = logging.getLogger(__name__)
@@ -53,6 +55,11 @@ class Refiner:
         # SO-Net score threshold used when a request leaves it unset: calibrated per checkpoint
         # on a validation split (model card); the paper's 0.7 for checkpoints that carry none
         self.default_threshold = float(self.meta.get("threshold", 0.7))
+        # how far a child must score above its parent to be kept: calibrated per checkpoint on
+        # validation frames (model card); 0 (the paper's strict "better than the parent") otherwise
+        self.default_margin = float(self.meta.get("margin", 0.0))
+        # the smallest surface step (m) along a split's cut: calibrated per checkpoint; 0 = no check
+        self.default_min_cut_step = float(self.meta.get("min_cut_step", 0.0))
 
     @property
     def device(self) -> str:
@@ -91,9 +98,10 @@ class Refiner:
         """Refine ``initial_labels`` (integer H×W, 0 = background) of ``frame``.
 
         ``foreground`` (bool H×W) feeds the Add operation; without it the table-plane
-        foreground is estimated from the point cloud. ``should_stop()`` is polled before every
-        expansion: when it returns True the search ends and the best graph so far is returned,
-        flagged partial (as when ``params.deadline_ms`` passes). numpy's BLAS runs
+        foreground is estimated from the point cloud. An all-zero ``initial_labels`` is valid:
+        the search starts from the background-only graph and only Add can find objects.
+        ``should_stop()`` is polled before every expansion: when it returns True the search ends
+        and the best graph so far is returned, flagged partial (as when ``params.deadline_ms`` passes). numpy's BLAS runs
         single-threaded meanwhile (see ``rice_engine.blas``).
         """
         with single_threaded_blas():
@@ -104,21 +112,8 @@ class Refiner:
                 keep_tree: bool) -> RefineResult:
         t0 = time.perf_counter()
         params = self.resolve_params(params)
-        if not isinstance(frame, Frame):
-            raise InputError("frame", f"expected rice_engine.Frame, got {type(frame).__name__}")
-        hw = (frame.height, frame.width)
-        initial = validate_labels(initial_labels, hw, "initial")
-        if not initial.any():
-            raise InputError("initial", "contains no objects (every pixel is 0)")
-        if foreground is not None:
-            if not isinstance(foreground, np.ndarray) or foreground.ndim != 2 or foreground.shape != hw:
-                got = foreground.shape if isinstance(foreground, np.ndarray) else type(foreground).__name__
-                raise InputError("foreground", f"expected a bool array of shape {hw}, got {got}")
-            foreground = np.asarray(foreground).reshape(hw).astype(bool)
-        xyz = frame.point_cloud()
-        valid = np.isfinite(xyz).all(axis=2) & (xyz[..., 2] > 0)
-        if not valid.any():
-            raise InputError("depth", "no valid depth in the frame (all zero, NaN or out of range)")
+        initial, foreground, xyz, valid = self._check_inputs(frame, initial_labels, foreground, "initial")
+        hw = initial.shape
         deadline = t0 + params.deadline_ms / 1000.0 if params.deadline_ms is not None else None
         timings: dict[str, float] = {}
 
@@ -131,7 +126,7 @@ class Refiner:
         root = SegGraph.from_labels(initial, params.min_size, self.config.edge_distance)
         timings["graph"] = time.perf_counter() - t
         notes: list[str] = []
-        n_in = int(len(np.unique(initial)) - 1)
+        n_in = int(np.count_nonzero(np.unique(initial)))
         if len(root.masks) < n_in:
             notes.append(f"{n_in - len(root.masks)} of {n_in} initial masks are smaller than "
                          f"params.min_size={params.min_size} px and were dropped")
@@ -159,9 +154,117 @@ class Refiner:
         timings["total"] = time.perf_counter() - t0
         if tree.partial:
             notes.append("stopped early (deadline or cancellation): best graph found so far")
+        if n_in == 0:
+            notes.append("the initial segmentation was empty (every pixel 0) and nothing was added"
+                         if not objects else f"the initial segmentation was empty; {len(objects)} objects "
+                                             "were added from the foreground")
         return RefineResult(labels=labels, uncertainty=uncertainty, contour_mean=contour_mean, objects=objects,
                             score=best.score, stats=tree.stats, timings=timings, partial=tree.partial,
                             notes=notes, model_version=self.version, tree=tree if keep_tree else None)
+
+    # ------------------------------------------------------------------ score
+    def score(self, frame: Frame, labels: np.ndarray, foreground: Optional[np.ndarray] = None) -> float:
+        """SGS-Net's estimate in [0, 1] of the quality of ``labels`` (see :meth:`assess`)."""
+        return self.assess(frame, labels, foreground).score
+
+    def assess(self, frame: Frame, labels: np.ndarray, foreground: Optional[np.ndarray] = None,
+               min_size: Optional[int] = None) -> ScoreResult:
+        """Score a segmentation without refining it.
+
+        ``labels``: integer H×W, 0 = background, any other id = one object (all 0 is valid: the
+        background-only graph is scored). Returns SGS-Net's estimate of 0.8·F + 0.2·F@.75 of
+        ``labels`` against the unknown ground truth, DeleteNet's keep probability per mask (under
+        its input id) and the Add op's candidates: foreground regions no mask covers, from
+        ``foreground`` (bool H×W) or, without it, the table-plane estimate. Masks under
+        ``min_size`` px (default ``RefineParams().min_size``) are left out of the scored graph and
+        listed with ``keep=None``.
+        """
+        with single_threaded_blas():
+            return self._assess(frame, labels, foreground, min_size)
+
+    def _assess(self, frame: Frame, labels: np.ndarray, foreground: Optional[np.ndarray],
+                min_size: Optional[int]) -> ScoreResult:
+        from scipy import ndimage
+
+        from .tree import score_graphs
+
+        t0 = time.perf_counter()
+        params = self.resolve_params(RefineParams(min_size=RefineParams.min_size if min_size is None else min_size))
+        labels, foreground, xyz, valid = self._check_inputs(frame, labels, foreground, "labels")
+        hw = labels.shape
+        timings: dict[str, float] = {}
+        notes: list[str] = []
+
+        t = time.perf_counter()
+        if foreground is None:
+            foreground = self._estimate_foreground(xyz, valid)
+            if foreground is None:
+                notes.append("no foreground given and no table plane found: missed regions were not searched")
+        timings["foreground"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        graph = SegGraph.from_labels(labels, params.min_size, self.config.edge_distance)
+        # the input ids, in increasing order, with area and box (x0, y0, x1, y1); from_labels keeps
+        # those with area ≥ min_size in this order, so graph.masks[k] belongs to the k-th kept id
+        ids = np.unique(labels)
+        ids = ids[ids != 0]
+        inputs: list[tuple[int, int, tuple[int, int, int, int]]] = []
+        if ids.size:
+            lut = np.zeros(int(ids.max()) + 1, dtype=np.int32)
+            lut[ids] = np.arange(1, ids.size + 1)
+            dense = lut[labels]
+            areas = np.bincount(dense.ravel(), minlength=ids.size + 1)
+            for k, sl in enumerate(ndimage.find_objects(dense, max_label=ids.size), start=1):
+                inputs.append((int(ids[k - 1]), int(areas[k]),
+                               (int(sl[1].start), int(sl[0].start), int(sl[1].stop), int(sl[0].stop))))
+        kept = [i for i, (_, area, _) in enumerate(inputs) if area >= params.min_size]
+        assert len(kept) == len(graph.masks)
+        timings["graph"] = time.perf_counter() - t
+
+        enc = FrameEncoder(self.nets, frame.rgb, xyz, device=self._device, cache=True, chunk=self.chunk)
+        timings["backbone"] = enc.backbone_time
+        ctx = OpContext(enc, params, foreground)
+        score = score_graphs(ctx, [graph], [enc.new_scope()], expandable=False)[0]
+        keep = 1.0 - ctx.delete_proposals(graph, None).scores
+        add = ctx.add_proposals(graph, None)
+        timings["encoder"] = enc.net_time
+        timings.update(enc.timers)
+
+        keep_of = {i: float(p) for i, p in zip(kept, keep)}
+        objects = [ScoredObject(oid, area, bbox, keep_of.get(i)) for i, (oid, area, bbox) in enumerate(inputs)]
+        small = len(inputs) - len(kept)
+        if small:
+            notes.append(f"{small} of {len(inputs)} masks are smaller than min_size={params.min_size} px: not scored "
+                         "(keep is null) and left out of the scored graph (their pixels count as background)")
+        missed_labels = np.zeros(hw, dtype=np.uint16)
+        missed: list[MissedRegion] = []
+        for j, (m, p) in enumerate(zip(add.payloads, add.scores), start=1):
+            m.paint(missed_labels, j)
+            y0, x0, y1, x1 = m.box
+            missed.append(MissedRegion(j, m.area, (x0, y0, x1, y1), float(p)))
+        timings["total"] = time.perf_counter() - t0
+        return ScoreResult(score=float(score), objects=objects, missed=missed, missed_labels=missed_labels,
+                           notes=notes, timings=timings, model_version=self.version)
+
+    @staticmethod
+    def _check_inputs(frame: Frame, labels: np.ndarray, foreground: Optional[np.ndarray], field: str
+                      ) -> tuple[np.ndarray, Optional[np.ndarray], np.ndarray, np.ndarray]:
+        """(labels uint16 H×W, foreground bool H×W or None, xyz float32 H×W×3, valid bool H×W);
+        raises InputError naming the field."""
+        if not isinstance(frame, Frame):
+            raise InputError("frame", f"expected rice_engine.Frame, got {type(frame).__name__}")
+        hw = (frame.height, frame.width)
+        labels = validate_labels(labels, hw, field)
+        if foreground is not None:
+            if not isinstance(foreground, np.ndarray) or foreground.ndim != 2 or foreground.shape != hw:
+                got = foreground.shape if isinstance(foreground, np.ndarray) else type(foreground).__name__
+                raise InputError("foreground", f"expected a bool array of shape {hw}, got {got}")
+            foreground = np.asarray(foreground).reshape(hw).astype(bool)
+        xyz = frame.point_cloud()
+        valid = np.isfinite(xyz).all(axis=2) & (xyz[..., 2] > 0)
+        if not valid.any():
+            raise InputError("depth", "no valid depth in the frame (all zero, NaN or out of range)")
+        return labels, foreground, xyz, valid
 
     def resolve_params(self, params: Optional[RefineParams] = None) -> RefineParams:
         """Validated params with the model's defaults filled in (the threshold)."""
@@ -170,6 +273,10 @@ class Refiner:
         params = (params or RefineParams()).validate()
         if params.threshold is None:
             params = dataclasses.replace(params, threshold=self.default_threshold)
+        if params.margin is None:
+            params = dataclasses.replace(params, margin=self.default_margin)
+        if params.min_cut_step is None:
+            params = dataclasses.replace(params, min_cut_step=self.default_min_cut_step)
         return params
 
     @staticmethod

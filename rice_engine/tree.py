@@ -3,10 +3,13 @@
 K expansion iterations over a snapshot of the current leaves; each leaf gets up
 to B candidate children, one random operation each (drawn uniformly among the
 enabled operations that have a perturbation scoring ≥ threshold); a child is
-kept only if SGS-Net scores it strictly above its parent. The search stops as
+kept only if SGS-Net scores it more than ``params.margin`` (calibrated per checkpoint; 0 = the paper's rule)
+above its parent. The search stops as
 soon as the total number of graph nodes or edges in the tree would exceed the
-budget (that child is not kept), or when the deadline passes (checked before
-every leaf expansion: the result is then flagged partial).
+budget (that child is not kept), or when the deadline passes or would pass
+during the next leaf expansion (checked before every leaf expansion, against
+the longest expansion so far, so the answer is not late by one expansion: the
+result is then flagged partial).
 
 All children of one leaf are encoded and scored in one batched call.
 """
@@ -107,6 +110,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     enc = ctx.enc
     stats = TreeStats()
     use_sgs = p.use_sgs
+    margin = p.margin or 0.0  # unresolved (None): the paper's strict comparison
     # Uncached mode reproduces the reference implementation's work pattern as the baseline: every
     # graph built and encoded from scratch, all SO-Nets run on each expanded leaf, the parent
     # re-scored in each comparison. The results are the same as in cached mode (asserted by the tests).
@@ -118,12 +122,18 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     stop = total_nodes > p.max_nodes or total_edges > p.max_edges
     stats.budget_exhausted = stop
     rejected: set[frozenset] = set()  # keysets SGS-Net already turned down (not scored again)
+    longest, started = 0.0, None  # the longest leaf expansion so far; when the last one started (clock s)
 
     for _k in range(p.iterations):
         if stop:
             break
         for leaf_id in tree.leaves():
-            if (deadline is not None and clock() >= deadline) or (should_stop is not None and should_stop()):
+            if deadline is not None:
+                now = clock()
+                if started is not None:
+                    longest = max(longest, now - started)
+                started = now
+            if (deadline is not None and now + longest >= deadline) or (should_stop is not None and should_stop()):
                 tree.partial = True
                 stop = True
                 break
@@ -170,7 +180,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             else:
                 scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
             for (op, child), s in zip(children, scores):
-                if use_sgs and not s > leaf.score:
+                if use_sgs and not s > leaf.score + margin:
                     stats.rejected += 1
                     rejected.add(child.keyset)
                     continue

@@ -192,6 +192,13 @@ class RefineParams:
     ops: tuple[str, ...] = ALL_OPS
     min_size: int = 250  # pixels; smaller pieces are dropped
     use_sgs: bool = True  # False: the ablation "SO-Nets only" (every child kept)
+    # a child is kept only if SGS-Net scores it more than ``margin`` above its parent;
+    # None: the checkpoint's calibrated value (0 for checkpoints that carry none: the paper's rule)
+    margin: Optional[float] = None
+    # a split is proposed only where the surfaces on the two sides of its cut lie at least this far
+    # apart (metres: a depth step or a crease; a printed edge has none); None: the checkpoint's
+    # calibrated value (0 = no check, for checkpoints that carry none)
+    min_cut_step: Optional[float] = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -218,6 +225,18 @@ class RefineParams:
             if not 0.0 <= float(self.threshold) <= 1.0:
                 raise InputError("params.threshold", f"must lie in [0, 1], got {self.threshold}")
             self.threshold = float(self.threshold)
+        if self.margin is not None:
+            if isinstance(self.margin, bool) or not isinstance(self.margin, (int, float, np.floating)):
+                raise InputError("params.margin", f"expected a number, got {self.margin!r}")
+            if not -1.0 <= float(self.margin) <= 1.0:
+                raise InputError("params.margin", f"must lie in [-1, 1], got {self.margin}")
+            self.margin = float(self.margin)
+        if self.min_cut_step is not None:
+            if isinstance(self.min_cut_step, bool) or not isinstance(self.min_cut_step, (int, float, np.floating)):
+                raise InputError("params.min_cut_step", f"expected a number of metres, got {self.min_cut_step!r}")
+            if not 0.0 <= float(self.min_cut_step) <= 1.0:
+                raise InputError("params.min_cut_step", f"must lie in [0, 1] metres, got {self.min_cut_step}")
+            self.min_cut_step = float(self.min_cut_step)
         if self.deadline_ms is not None:
             if isinstance(self.deadline_ms, bool) or not isinstance(self.deadline_ms, (int, float, np.floating)):
                 raise InputError("params.deadline_ms", f"expected a number of milliseconds, got {self.deadline_ms!r}")
@@ -277,6 +296,64 @@ class ObjectInfo:
 
     def to_dict(self) -> dict[str, Any]:
         return {"id": self.id, "area": self.area, "bbox": list(self.bbox), "confidence": self.confidence, "op": self.op}
+
+
+@dataclass
+class ScoredObject:
+    """One mask of a scored segmentation, under its input id."""
+
+    id: int  # the label id in the input image
+    area: int
+    bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive)
+    keep: Optional[float]  # 1 − DeleteNet's delete probability; None: smaller than min_size, not scored
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "area": self.area, "bbox": list(self.bbox), "keep": self.keep}
+
+
+@dataclass
+class MissedRegion:
+    """A candidate of the Add operation: foreground that no mask covers."""
+
+    id: int  # its value in ``ScoreResult.missed_labels`` (1..M)
+    area: int
+    bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive)
+    keep: float  # DeleteNet's probability that it is an object (1 − delete probability)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "area": self.area, "bbox": list(self.bbox), "keep": self.keep}
+
+
+@dataclass
+class ScoreResult:
+    """``Refiner.assess``: SGS-Net's estimate of a segmentation's quality, with per-object detail.
+
+    ``score`` estimates 0.8·F + 0.2·F@.75 of the segmentation against the unknown ground truth
+    (what SGS-Net regresses), in [0, 1]. ``objects`` lists every input id in increasing order;
+    masks smaller than ``min_size`` carry ``keep=None`` and are left out of the scored graph (their
+    pixels count as background). ``missed`` are the Add op's candidates (only with a given or
+    estimated foreground), painted 1..M in ``missed_labels`` (uint16 H×W, 0 elsewhere).
+    """
+
+    score: float
+    objects: list[ScoredObject] = field(default_factory=list)
+    missed: list[MissedRegion] = field(default_factory=list)
+    missed_labels: Optional[np.ndarray] = None  # uint16 H×W
+    notes: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    model_version: str = ""
+
+    def summary(self) -> dict[str, Any]:
+        """Everything but the arrays, JSON-ready."""
+        return {
+            "score": self.score,
+            "num_objects": len(self.objects),
+            "objects": [o.to_dict() for o in self.objects],
+            "missed": [m.to_dict() for m in self.missed],
+            "notes": self.notes,
+            "timings": self.timings,
+            "model_version": self.model_version,
+        }
 
 
 @dataclass

@@ -446,9 +446,8 @@ def test_invalid_inputs_name_the_field(refiner, scene):
     with pytest.raises(InputError) as e:
         refiner.refine(frame, gt[:-1])
     assert e.value.field == "initial"
-    with pytest.raises(InputError) as e:
-        refiner.refine(frame, np.zeros_like(gt))
-    assert e.value.field == "initial" and "no objects" in str(e.value)
+    # an all-zero initial segmentation is valid input (tests/test_scorer.py: the search starts from
+    # the background-only graph)
     bad = Frame(frame.rgb, depth=np.zeros_like(frame.depth), intrinsics=frame.intrinsics)
     with pytest.raises(InputError) as e:
         refiner.refine(bad, gt)
@@ -511,3 +510,122 @@ def test_masks_without_a_valid_split_are_never_split_even_at_threshold_zero(refi
     props.payloads = [None] * len(props.payloads)  # no mask has a valid split
     props.scores = np.zeros(len(g.masks))
     assert ctx.make_child(g, props, np.random.default_rng(0)) is None
+
+
+# --------------------------------------------------------------------------- budgets, confidence, seeds
+def test_edge_budget_stops_the_search(refiner, scene, growing_tree):
+    """A frame and budget where max_edges, not max_nodes, ends the search: the budget is exactly
+    the edges of the first graphs the unbounded search keeps, so the next graph it kept (with
+    edges) no longer fits, while the node budget is out of reach."""
+    frame, gt = scene
+    for seed in range(4):
+        base = dict(seed=seed, threshold=0.0, iterations=3, branch=3, max_nodes=10**6, **SMALL)
+        full, _ = _tree(refiner, frame, gt, RefineParams(max_edges=10**8, **base))
+        edges = [n.graph.num_edges for n in full.nodes]  # in the order the search kept them (root first)
+        k = next((i for i in range(1, len(edges) - 1) if edges[i + 1] > 0), None)
+        if k is not None:
+            break
+    assert k is not None, "no tree kept a child and then a graph with edges"
+    assert not full.stats.budget_exhausted
+    budget = sum(edges[:k + 1])
+    tree, _ = _tree(refiner, frame, gt, RefineParams(max_edges=budget, **base))
+    assert tree.stats.budget_exhausted and not tree.partial
+    assert tree.stats.edges == sum(n.graph.num_edges for n in tree.nodes) <= budget
+    assert tree.stats.nodes == sum(n.graph.num_nodes for n in tree.nodes)
+    # the same search up to the graph that did not fit ...
+    assert [n.graph.keyset for n in tree.nodes] == [n.graph.keyset for n in full.nodes[:k + 1]]
+    nxt = full.nodes[k + 1].graph
+    assert tree.stats.edges + nxt.num_edges > budget  # ... which the edge budget refused
+    assert tree.stats.nodes + nxt.num_nodes <= base["max_nodes"]  # and the node budget would have taken
+    # with a larger max_edges (and the same max_nodes) the same search went further
+    assert len(full.nodes) > len(tree.nodes) and full.stats.edges > budget
+
+
+def _rect_mask(hw, y0, y1, x0, x1, origin="initial") -> Mask:
+    full = np.zeros(hw, bool)
+    full[y0:y1, x0:x1] = True
+    return Mask.from_full(full, origin)
+
+
+@pytest.mark.parametrize("k", [0, 1, 3, 5])
+def test_object_confidence_is_the_fraction_of_leaves_holding_the_mask(k):
+    from rice_engine.uncertainty import object_confidence
+
+    hw = (40, 50)
+    target = _rect_mask(hw, 5, 15, 5, 15)  # 100 px
+    same = _rect_mask(hw, 5, 15, 5, 15, origin="split")  # the same pixels from another op
+    near = _rect_mask(hw, 5, 15, 5, 14)  # 90 px inside the target: IoU exactly 0.9
+    far = _rect_mask(hw, 5, 15, 5, 13)  # IoU 0.8
+    other = _rect_mask(hw, 20, 30, 20, 30)
+    n = 5
+    holding = [SegGraph((other, target), hw), SegGraph((same,), hw)]
+    missing = [SegGraph((far, other), hw), SegGraph((other,), hw), SegGraph((), hw)]
+    leaves = [holding[i % 2] for i in range(k)] + [missing[i % 3] for i in range(n - k)]
+    assert object_confidence(target, leaves) == k / n
+    # a mask with IoU ≥ 0.9 counts as the same object (inclusive), one below does not
+    assert object_confidence(target, leaves + [SegGraph((near,), hw)]) == (k + 1) / (n + 1)
+    assert object_confidence(target, leaves + [SegGraph((near,), hw)], iou=0.95) == k / (n + 1)
+    assert object_confidence(target, []) == 1.0  # no leaves: nothing contradicts the mask
+
+
+@pytest.fixture
+def seedless_growth(monkeypatch):
+    """Like ``growing_tree``, but the jitter depends on the graph only, not on ``params.seed``:
+    whatever differs between two seeds comes from the search's own random draws."""
+    import hashlib
+
+    from rice_engine import tree as tree_mod
+
+    real = tree_mod.score_graphs
+
+    def jittered(ctx, graphs, scopes, **kw):
+        out = []
+        for g, s in zip(graphs, real(ctx, graphs, scopes, **kw)):
+            h = hashlib.blake2b(b"".join(sorted(g.keyset)), digest_size=4).digest()
+            out.append(0.5 * s + 0.5 * int.from_bytes(h, "little") / 2**32)
+        return out
+
+    monkeypatch.setattr(tree_mod, "score_graphs", jittered)
+
+
+GROW = dict(threshold=0.0, iterations=2, branch=2, **SMALL)
+
+
+def test_object_confidence_of_a_refinement_is_recomputed_from_its_tree(refiner, scene, seedless_growth):
+    frame, gt = scene
+    for seed in range(6):  # the first seed whose tree has several leaves that disagree on a mask
+        res = refiner.refine(frame, gt, params=RefineParams(seed=seed, **GROW), keep_tree=True)
+        if min(o.confidence for o in res.objects) < 1.0:
+            break
+    tree = res.tree
+    leaves = [tree.nodes[i].graph for i in tree.leaves()]
+    assert len(leaves) == res.stats.leaves >= 2
+    assert np.array_equal(res.labels, tree.nodes[tree.best()].graph.labels)
+    confidences = []
+    for o in res.objects:
+        a = res.labels == o.id
+        hits = 0
+        for g in leaves:  # a leaf holds the object if one of its masks has IoU ≥ 0.9 with it
+            ious = [np.count_nonzero(a & (g.labels == j)) / np.count_nonzero(a | (g.labels == j))
+                    for j in range(1, len(g) + 1)]
+            hits += max(ious, default=0.0) >= 0.9
+        assert 0.0 <= o.confidence <= 1.0
+        assert o.confidence == hits / len(leaves), o.id
+        confidences.append(o.confidence)
+    assert min(confidences) < 1.0, "every leaf agreed on every mask: nothing was checked"
+
+
+def test_different_seeds_grow_different_trees_and_a_seed_repeats(refiner, scene, seedless_growth):
+    frame, gt = scene
+
+    def run(seed):
+        return refiner.refine(frame, gt, params=RefineParams(seed=seed, **GROW), keep_tree=True)
+
+    def layout(res):
+        return [(n.parent, n.op, n.graph.keyset, n.score) for n in res.tree.nodes]
+
+    a, again, b = run(0), run(0), run(1)
+    assert a.stats.accepted >= 1 and b.stats.accepted >= 1  # both trees grew
+    assert layout(a) == layout(again) and a.stats == again.stats
+    assert np.array_equal(a.labels, again.labels) and a.score == again.score
+    assert {n.graph.keyset for n in a.tree.nodes} != {n.graph.keyset for n in b.tree.nodes}

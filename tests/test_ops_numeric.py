@@ -343,8 +343,28 @@ def test_add_candidates_finds_uncovered_blob_and_ignores_tiny_one():
     assert c.dtype == bool and c.shape == (H, W)
     assert iou(c, rect((H, W), 70, 100, 80, 110)) == 1.0  # grown back to the full blob
     assert not (c & (labels > 0)).any() and not (c & ~fg).any()
-    # without the erosion (and a low threshold) the sliver and the tiny blob are candidates too
-    assert len(add_candidates(fg, labels, min_size=50, erosion=0)) == 3
+    # without the width test (and a low threshold) the sliver and the tiny blob are candidates too
+    assert len(add_candidates(fg, labels, min_size=50, min_width=1)) == 3
+
+
+def test_add_candidates_ignore_the_ring_of_a_foreground_that_reaches_past_the_masks():
+    """A learned foreground reaches a few px past the objects: the ring it leaves between them
+    and the masks holds thousands of pixels but is no object. An uncovered object is found."""
+    import cv2
+
+    H, W = 240, 320
+    labels = np.zeros((H, W), np.uint16)
+    labels[40:140, 30:130] = 1
+    labels[60:120, 131:220] = 2  # touching the first
+    obj = rect((H, W), 170, 210, 240, 300)  # an object no mask covers
+    for r in (3, 5, 7):
+        k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+        fg = cv2.dilate(((labels > 0) | obj).astype(np.uint8), k).astype(bool)
+        ring = fg & (labels == 0) & ~cv2.dilate(obj.astype(np.uint8), k).astype(bool)
+        assert ring.sum() > 1000  # far above min_size: the area test alone would keep it
+        cands = add_candidates(fg, labels, min_size=250)
+        assert len(cands) == 1, r
+        assert (cands[0] & obj).sum() == obj.sum() and not (cands[0] & (labels > 0)).any()
 
 
 def test_add_candidates_keeps_bridged_blobs_apart():

@@ -378,6 +378,16 @@ def drop_small(labels: np.ndarray, min_size: int) -> np.ndarray:
     return out
 
 
+def random_profile(rng: np.random.Generator) -> PerturbConfig:
+    """A profile with random rates of every kind of error (under- and over-segmentation, bleeding,
+    border fragments, misses, false positives): SGS-Net's training roots, so that every
+    operation is sometimes better and sometimes worse than the graph it changes."""
+    u = rng.uniform
+    return PerturbConfig(merge_rate=u(0, 0.4), max_group=int(rng.integers(2, 5)), split_rate=u(0, 0.2),
+                         edge_split_rate=u(0, 0.2), fragment_rate=u(0, 0.25), bleed_rate=u(0, 0.2),
+                         miss_rate=u(0, 0.15), false_positives=u(0, 2.0))
+
+
 # --------------------------------------------------------------------------- public API
 def simulate_initial(gt: np.ndarray, profile: Union[str, PerturbConfig] = "uoisnet3d",
                      rng: Optional[np.random.Generator] = None, seed: Optional[int] = None,

@@ -23,16 +23,16 @@ from typing import Any, Optional, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from .metrics import METRIC_KEYS, frame_metrics, graph_score_target, mean_metrics
-from .types import Frame, RefineParams
+from ..metrics import METRIC_KEYS, frame_metrics, graph_score_target, mean_metrics
+from ..types import Frame, RefineParams
 
-EXPERIMENTS = ("sota", "ablation", "ranking", "ops", "figures")
+EXPERIMENTS = ("sota", "ablation", "ranking", "ops", "figures", "prefers-truth", "cut-depth")
 DEFAULT_METHODS = ("uoisnet3d", "ucn", "maskrcnn", "pointgroup", "classical")
 TABLE_KEYS = ("overlap_Pn", "overlap_Rn", "overlap_Fn", "boundary_Pn", "boundary_Rn", "boundary_Fn", "F@.75", "Fn@.75")
 
 
 def load_frames(root: str, fmt: str = "auto", limit: Optional[int] = None) -> list[tuple[str, Frame, np.ndarray]]:
-    from .data.loaders import load_dataset
+    from ..data.loaders import load_dataset
 
     ds = load_dataset(root, fmt)
     n = len(ds) if limit is None else min(limit, len(ds))
@@ -46,13 +46,49 @@ def load_frames(root: str, fmt: str = "auto", limit: Optional[int] = None) -> li
 
 
 def initial_segmentation(method: str, frame: Frame, gt: np.ndarray, index: int) -> np.ndarray:
+    """``classical`` (the bundled segmenter), ``truth`` (the labels themselves: what RICE does to
+    a perfect segmentation) or a simulated profile seeded by the frame index."""
+    if method == "truth":
+        from ..types import relabel_sequential
+
+        return relabel_sequential(np.asarray(gt)).astype(np.uint16)
     if method == "classical":
-        from .initial import segment
+        from ..initial import segment
 
         return segment(frame)
-    from .data.perturb import simulate_initial
+    from ..data.perturb import simulate_initial
 
     return simulate_initial(gt, method, seed=1000 + index, depth=frame.depth, rgb=frame.rgb)
+
+
+FOREGROUNDS = ("estimate", "labels")
+
+
+def labelled_foreground(gt: np.ndarray, dilation: int = 7) -> np.ndarray:
+    """The labelled objects' region dilated by ``dilation`` px (bool H×W): a foreground as a
+    learned one would give, reaching a few pixels past the objects."""
+    import cv2
+
+    k = np.ones((2 * dilation + 1, 2 * dilation + 1), np.uint8)
+    return cv2.dilate((np.asarray(gt) > 0).astype(np.uint8), k).astype(bool)
+
+
+def frame_foreground(kind: str, gt: np.ndarray) -> Optional[np.ndarray]:
+    """``estimate``: None (the engine fits the table plane); ``labels``: ``labelled_foreground``."""
+    if kind == "estimate":
+        return None
+    if kind == "labels":
+        return labelled_foreground(gt)
+    raise ValueError(f"foreground must be one of {FOREGROUNDS}, got {kind!r}")
+
+
+def engine_view(initial: np.ndarray, min_size: int) -> np.ndarray:
+    """The initial segmentation as the engine starts from it: masks under ``min_size`` px dropped.
+    Both sides of every comparison are scored on this (the engine never sees smaller masks, so
+    scoring the raw initial would credit RICE with their removal)."""
+    from ..graph import SegGraph
+
+    return SegGraph.from_labels(initial, min_size).labels
 
 
 def _summary(per_seed: list[dict[str, float]]) -> dict[str, dict[str, float]]:
@@ -60,13 +96,15 @@ def _summary(per_seed: list[dict[str, float]]) -> dict[str, dict[str, float]]:
             for k in METRIC_KEYS}
 
 
-def refine_dataset(refiner, frames, initials, params: RefineParams, seeds: Sequence[int], bar=None) -> dict[str, Any]:
+def refine_dataset(refiner, frames, initials, params: RefineParams, seeds: Sequence[int], bar=None,
+                   foreground: str = "estimate") -> dict[str, Any]:
     per_seed = []
     times = []
     for seed in seeds:
         rows = []
         for (name, frame, gt), init in zip(frames, initials):
-            res = refiner.refine(frame, init, params=replace(params, seed=seed))
+            res = refiner.refine(frame, init, foreground=frame_foreground(foreground, gt),
+                                 params=replace(params, seed=seed))
             rows.append(frame_metrics(res.labels, gt))
             times.append(res.timings["total"])
             if bar is not None:
@@ -75,14 +113,16 @@ def refine_dataset(refiner, frames, initials, params: RefineParams, seeds: Seque
     return {"metrics": _summary(per_seed), "per_seed": per_seed, "sec_per_frame": float(np.mean(times))}
 
 
-def run_sota(refiner, frames, methods, seeds, params, ops=None, label="sota") -> dict[str, Any]:
+def run_sota(refiner, frames, methods, seeds, params, ops=None, label="sota", foreground: str = "estimate"
+             ) -> dict[str, Any]:
     out: dict[str, Any] = {}
     bar = tqdm(total=len(methods) * len(seeds) * len(frames), desc=label, unit="frame")
     for method in methods:
-        initials = [initial_segmentation(method, f, gt, i) for i, (_, f, gt) in enumerate(frames)]
+        initials = [engine_view(initial_segmentation(method, f, gt, i), params.min_size)
+                    for i, (_, f, gt) in enumerate(frames)]
         init_m = mean_metrics([frame_metrics(init, gt) for init, (_, _, gt) in zip(initials, frames)])
         p = params if ops is None else replace(params, ops=ops)
-        rice = refine_dataset(refiner, frames, initials, p, seeds, bar)
+        rice = refine_dataset(refiner, frames, initials, p, seeds, bar, foreground)
         out[method] = {"initial": init_m, "rice": rice["metrics"], "per_seed": rice["per_seed"],
                        "sec_per_frame": rice["sec_per_frame"]}
     bar.close()
@@ -90,7 +130,8 @@ def run_sota(refiner, frames, methods, seeds, params, ops=None, label="sota") ->
 
 
 def run_ablation(refiner, frames, method, seeds, params) -> dict[str, Any]:
-    initials = [initial_segmentation(method, f, gt, i) for i, (_, f, gt) in enumerate(frames)]
+    initials = [engine_view(initial_segmentation(method, f, gt, i), params.min_size)
+                for i, (_, f, gt) in enumerate(frames)]
     bar = tqdm(total=2 * len(seeds) * len(frames), desc="ablation", unit="frame")
     so_only = replace(params, branch=1, iterations=5, use_sgs=False)
     out = {"method": method,
@@ -112,10 +153,10 @@ def ndcg(relevance_in_ranked_order: Sequence[float]) -> float:
 
 def run_ranking(refiner, frames, method, seeds, params) -> dict[str, Any]:
     """The SO-Nets-only chain of graphs (B=1, K=5) ranked three ways."""
-    from .encoding import FrameEncoder
-    from .graph import SegGraph
-    from .ops.graph_ops import OpContext
-    from .tree import build_tree, score_graphs
+    from ..encoding import FrameEncoder
+    from ..graph import SegGraph
+    from ..ops.graph_ops import OpContext
+    from ..tree import build_tree, score_graphs
 
     p0 = replace(refiner.resolve_params(params), branch=1, iterations=5, use_sgs=False)
     res: dict[str, list[float]] = {"sgs": [], "so": [], "min": [], "mae": []}
@@ -148,10 +189,11 @@ def run_ranking(refiner, frames, method, seeds, params) -> dict[str, Any]:
                for k, v in res.items()}}
 
 
-def run_ops(refiner, frames, methods, seeds, params) -> dict[str, Any]:
+def run_ops(refiner, frames, methods, seeds, params, foreground: str = "estimate") -> dict[str, Any]:
     out = {}
     for label, ops in (("split", ("split",)), ("merge", ("merge",)), ("delete/add", ("delete", "add"))):
-        out[label] = run_sota(refiner, frames, methods, seeds, params, ops=ops, label=f"ops:{label}")
+        out[label] = run_sota(refiner, frames, methods, seeds, params, ops=ops, label=f"ops:{label}",
+                              foreground=foreground)
     return out
 
 
@@ -160,7 +202,7 @@ def make_figures(refiner, frames, out_dir: Path, method: str = "classical", n: i
     """Paper-style figure (initial | refined | uncertainty | ground truth) for ``n`` frames spread
     over the set, and the sample tree (SGS-Net and true scores) of the one whose search kept the
     most graphs — the figure is there to show the search, and a root-only tree shows nothing."""
-    from .viz import refinement_figure, save_rgb, tree_figure
+    from ..viz import refinement_figure, save_rgb, tree_figure
 
     params = params or RefineParams()
     out_dir = Path(out_dir)
@@ -193,7 +235,8 @@ def markdown(results: dict[str, Any]) -> str:
     hdr = "| method | " + " | ".join(["Overlap P_n", "R_n", "F_n", "Boundary P_n", "R_n", "F_n", "F@.75", "F_n@.75"]) + " |"
     sep = "|---" * (len(TABLE_KEYS) + 1) + "|"
     if "sota" in results:
-        lines += ["### SOTA improvement (initial → RICE, mean ± std over seeds)", "", hdr, sep]
+        lines += [f"### SOTA improvement (initial → RICE, mean ± std over seeds; foreground: "
+                  f"{results.get('foreground', 'estimate')})", "", hdr, sep]
         for method, r in results["sota"].items():
             lines.append(f"| {method} initial | " + " | ".join(_pct(r["initial"][k]) for k in TABLE_KEYS) + " |")
             lines.append(f"| {method} + RICE | " + " | ".join(
@@ -229,6 +272,14 @@ def markdown(results: dict[str, Any]) -> str:
                 cells.append(f"{_pct(r['F@.75']['mean'])} / {_pct(r['Fn@.75']['mean'])}")
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
         lines.append("")
+    if "prefers-truth" in results:
+        from .judgement import markdown_prefers_truth
+
+        lines += markdown_prefers_truth(results["prefers-truth"])
+    if "cut-depth" in results:
+        from .judgement import markdown_cut_depth
+
+        lines += markdown_cut_depth(results["cut-depth"])
     if "figures" in results:
         f = results["figures"]
         lines += ["### Figures", ""] + [f"![]({Path(x).name})" for x in f["files"]] + [""]
@@ -240,8 +291,9 @@ def markdown(results: dict[str, Any]) -> str:
 def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optional[str] = None,
                     methods: Sequence[str] = DEFAULT_METHODS, seeds: int = 5, limit: Optional[int] = None,
                     device: str = "auto", params: Optional[RefineParams] = None,
-                    ablation_method: str = "uoisnet3d", figures_dir: Optional[str] = None) -> dict[str, Any]:
-    from .refiner import Refiner
+                    ablation_method: str = "uoisnet3d", figures_dir: Optional[str] = None,
+                    foreground: str = "estimate") -> dict[str, Any]:
+    from ..refiner import Refiner
 
     refiner = Refiner.load(weights, device=device)
     frames = load_frames(data, fmt, limit)
@@ -251,15 +303,25 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
     seed_list = list(range(seeds))
     t0 = time.time()
     out: dict[str, Any] = {"data": str(data), "format": fmt, "frames": len(frames), "seeds": seed_list,
-                           "model_version": refiner.version, "params": params.to_dict()}
+                           "model_version": refiner.version, "params": refiner.resolve_params(params).to_dict(),
+                           "foreground": foreground}
     if "sota" in names:
-        out["sota"] = run_sota(refiner, frames, methods, seed_list, params)
+        out["sota"] = run_sota(refiner, frames, methods, seed_list, params, foreground=foreground)
+    if "prefers-truth" in names:
+        from .judgement import run_prefers_truth
+
+        out["prefers-truth"] = run_prefers_truth(refiner, frames, params, foreground=foreground)
+    if "cut-depth" in names:
+        from .judgement import run_cut_depth
+
+        out["cut-depth"] = run_cut_depth(refiner, frames, params)
     if "ablation" in names:
         out["ablation"] = run_ablation(refiner, frames, ablation_method, seed_list, params)
     if "ranking" in names:
         out["ranking"] = run_ranking(refiner, frames, ablation_method, seed_list, params)
     if "ops" in names:
-        out["ops"] = run_ops(refiner, frames, [m for m in methods if m != "classical"], seed_list[:2], params)
+        out["ops"] = run_ops(refiner, frames, [m for m in methods if m != "classical"], seed_list[:2], params,
+                             foreground)
     if "figures" in names:
         out["figures"] = make_figures(refiner, frames, Path(figures_dir or "docs"), method=methods[-1])
     out["wall_s"] = time.time() - t0

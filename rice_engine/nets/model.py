@@ -43,11 +43,14 @@ class RiceNets(nn.Module):
         return self.adapter(self.backbone(rgb))
 
     def encode(self, rgb_feat: torch.Tensor, xyz: torch.Tensor, mask: torch.Tensor,
-               need_split: bool = True) -> dict[str, torch.Tensor]:
-        """Crops [B,C,s,s], [B,3,s,s], [B,1,s,s] → {"delete": [B,Dd], "sgs": [B,d], "split": [B,1,s,s] logits}."""
+               need_split: bool = True, keep_pooled: bool = False) -> dict[str, Any]:
+        """Crops [B,C,s,s], [B,3,s,s], [B,1,s,s] → {"delete": [B,Dd], "sgs": [B,d], "split": [B,1,s,s] logits}
+        (and "pooled", the streams' pooled features, with ``keep_pooled``)."""
         streams = self.streams(rgb_feat, xyz, mask)
         feats = pooled(streams)
-        out = {"delete": self.delete_head(feats), "sgs": self.sgs.embed(feats)}
+        out: dict[str, Any] = {"delete": self.delete_head(feats), "sgs": self.sgs.embed(feats)}
+        if keep_pooled:
+            out["pooled"] = feats
         if need_split:
             out["split"] = self.split(streams)
         return out

@@ -3,12 +3,18 @@
 Reference constants (``anchors/rice-reference.md`` §4): one 3×3 erosion of F ∖ ∪S,
 8-connected components, keep those with more than 250 px (counted after erosion).
 
-Decision: the kept components are **grown back** by the erosion (Chebyshev ``erosion`` px),
-but only into F ∖ ∪S and each restored pixel going to its nearest component, so a candidate
-never overlaps an existing mask or leaves F, and two blobs the erosion separated stay two
-candidates. The erosion's job is to break thin bridges and drop the slivers F and the masks
-leave along each other's borders; without growing back, every candidate would lose a 1-px
-rim (~60 px on a 250-px blob), which costs overlap and boundary F for no gain.
+Decisions:
+
+* **A minimum width, not only an area.** Every learned foreground reaches a few pixels past
+  the objects, so F ∖ ∪S is mostly a thin ring around the masks, and a 7-px ring around a
+  large object holds thousands of pixels. The reference's single 3×3 erosion keeps such rings
+  as "objects". Here F ∖ ∪S is eroded by a (``min_width``)² square (11 px by default: Chebyshev
+  radius 5), so only regions at least that wide anywhere seed a candidate; the area test
+  (> ``min_size``) is made after growing back.
+* **Grown back** by the erosion, but only into F ∖ ∪S and each restored pixel going to its
+  nearest component, so a candidate never overlaps an existing mask or leaves F, and two
+  blobs the erosion separated stay two candidates. Without growing back every candidate would
+  lose its rim, which costs overlap and boundary F for no gain.
 """
 
 from __future__ import annotations
@@ -17,16 +23,19 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-_SQUARE3 = np.ones((3, 3), np.uint8)
+MIN_WIDTH = 11  # px: the narrowest uncovered region that can seed a candidate
 
 
 def add_candidates(foreground: np.ndarray, labels: np.ndarray, min_size: int = 250,
-                   erosion: int = 1) -> list[np.ndarray]:
+                   min_width: int = MIN_WIDTH) -> list[np.ndarray]:
     """bool[H, W] candidate masks from foreground bool[H, W] and labels uint16[H, W] (0 = uncovered).
 
+    A candidate is a part of ``foreground & (labels == 0)`` that is at least ``min_width`` px
+    wide somewhere (a ``min_width``² square fits in it) and holds more than ``min_size`` px.
     Candidates are in raster order of their first pixel; they are pairwise disjoint and lie in
-    ``foreground & (labels == 0)``.
+    ``foreground & (labels == 0)``. ``min_width`` ≤ 1: no width test.
     """
+    erosion = max(int(min_width) - 1, 0) // 2
     foreground = np.asarray(foreground, dtype=bool)
     labels = np.asarray(labels)
     if foreground.shape != labels.shape or foreground.ndim != 2:
@@ -34,9 +43,9 @@ def add_candidates(foreground: np.ndarray, labels: np.ndarray, min_size: int = 2
     residual = foreground & (labels == 0)
     seed = residual.view(np.uint8)
     if erosion > 0:
-        seed = cv2.erode(seed, _SQUARE3, iterations=int(erosion))
+        seed = cv2.erode(seed, np.ones((2 * erosion + 1, 2 * erosion + 1), np.uint8))
     n, comp, stats, _ = cv2.connectedComponentsWithStats(seed, connectivity=8)
-    keep = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] > min_size)
+    keep = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] > (0 if erosion > 0 else min_size))
     keep = keep[keep > 0]
     if keep.size == 0:
         return []
@@ -58,4 +67,5 @@ def add_candidates(foreground: np.ndarray, labels: np.ndarray, min_size: int = 2
         if grow.any():
             _, (ir, ic) = ndimage.distance_transform_edt(~seeds, return_indices=True)
             sub[grow] = sub[ir[grow], ic[grow]]
-    return [comp == i for i in range(1, keep.size + 1)]
+    sizes = np.bincount(comp.ravel(), minlength=keep.size + 1)
+    return [comp == i for i in range(1, keep.size + 1) if sizes[i] > min_size]

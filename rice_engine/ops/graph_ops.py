@@ -104,6 +104,10 @@ class OpContext:
                 t = time.perf_counter()
                 prop = sample_split(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key))
                 pieces = upsample_pieces(prop.cut_labels, it.box, m, self.params.min_size) if prop is not None else None
+                if pieces and self.params.min_cut_step:
+                    step = self.cut_step(m, pieces)
+                    if step is not None and step < self.params.min_cut_step:
+                        pieces = None  # one smooth surface across the cut: a printed edge, not two objects
                 enc.add_time("split_sampling", time.perf_counter() - t)
                 cached = (prop.score, pieces) if pieces else None
                 if enc.cache_enabled:
@@ -111,6 +115,21 @@ class OpContext:
             if cached is not None:
                 scores[i], payloads[i] = cached
         return Proposals("split", scores, payloads)
+
+    def cut_step(self, m: Mask, pieces: list[Mask], band: int = 6) -> Optional[float]:
+        """``geometry.cut_discontinuity`` between the two largest pieces of a split of ``m``."""
+        from ..geometry import cut_discontinuity
+
+        a, b = sorted(pieces, key=lambda p: -p.area)[:2]
+        h, w = self.enc.hw
+        y0, x0, y1, x1 = m.box
+        r0, c0, r1, c1 = max(y0 - band, 0), max(x0 - band, 0), min(y1 + band, h), min(x1 + band, w)
+        sa = np.zeros((r1 - r0, c1 - c0), bool)
+        sb = np.zeros_like(sa)
+        for piece, canvas in ((a, sa), (b, sb)):
+            py0, px0, py1, px1 = piece.box
+            canvas[py0 - r0:py1 - r0, px0 - c0:px1 - c0] |= piece.bits
+        return cut_discontinuity(self.enc.xyz[r0:r1, c0:c1], sa, sb, band=band)
 
     # ----------------------------------------------------------------- merge
     def merge_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:

@@ -27,6 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="SplitNet loss: balanced = class-weighted BCE (paper), plain = mean BCE (reference code)")
     p.add_argument("--split-only", action="store_true",
                    help="stage 1 trains only the SplitNet decoder (e.g. to recalibrate shipped weights with --init)")
+    p.add_argument("--pair-weight", type=float, default=1.0,
+                   help="stage 2: weight of the parent-child ranking term, balanced by op and sign (0 = off)")
+    p.add_argument("--gt-root-share", type=float, default=0.35,
+                   help="stage 2: share of candidate trees rooted in the ground truth (the rest in simulated initials)")
+    p.add_argument("--max-graphs", type=int, default=32, help="stage 2: candidate graphs per frame")
     p.add_argument("--ship", default=None, help="copy the final weights here (e.g. rice_engine/weights/rice_v1.pt)")
     p.set_defaults(func=run)
 
@@ -37,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(data=args.data, out=args.out, steps1=args.steps1, steps2=args.steps2, lr=args.lr,
                       seed=args.seed, device=args.device, threads=args.threads, init=args.init,
                       depth_noise=not args.no_depth_noise, modality_tuning=not args.no_modality_tuning,
-                      split_loss=args.split_loss, split_only=args.split_only)
+                      split_loss=args.split_loss, split_only=args.split_only, pair_weight=args.pair_weight,
+                      gt_root_share=args.gt_root_share, max_graphs=args.max_graphs)
     stages = tuple(int(s) for s in args.stages.split(",") if s.strip())
     final = Trainer(cfg).run(stages)
     print(f"weights: {final}")

@@ -7,11 +7,12 @@ it into crops and losses.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import cv2
 import numpy as np
 
+from ..data.mistakes import random_blob
 from ..graph import Mask, SegGraph, sample_grid
 from ..metrics import graph_score_target
 
@@ -58,33 +59,6 @@ def majority_label(mask: Mask, gt: np.ndarray) -> tuple[int, float]:
     ids, counts = np.unique(vals, return_counts=True)
     k = int(np.argmax(counts))
     return int(ids[k]), float(counts[k] / counts.sum())
-
-
-def random_blob(hw: tuple[int, int], rng: np.random.Generator, allowed: np.ndarray,
-                area: tuple[int, int] = (300, 6000)) -> Optional[Mask]:
-    """A random ellipse/polygon inside ``allowed`` (bool H×W), or None."""
-    h, w = hw
-    for _ in range(10):
-        a = rng.uniform(*area)
-        r = np.sqrt(a / np.pi)
-        ax = (r * rng.uniform(0.6, 1.6), r * rng.uniform(0.6, 1.6))
-        cy, cx = rng.uniform(0, h), rng.uniform(0, w)
-        img = np.zeros(hw, np.uint8)
-        if rng.random() < 0.5:
-            cv2.ellipse(img, (int(cx), int(cy)), (max(2, int(ax[0])), max(2, int(ax[1]))),
-                        float(rng.uniform(0, 180)), 0, 360, 1, -1)
-        else:
-            n = int(rng.integers(3, 8))
-            ang = np.sort(rng.uniform(0, 2 * np.pi, n))
-            rad = r * rng.uniform(0.5, 1.5, n)
-            pts = np.stack([cx + rad * np.cos(ang), cy + rad * np.sin(ang)], 1).astype(np.int32)
-            cv2.fillPoly(img, [pts], 1)
-        m = img.astype(bool) & allowed
-        if m.sum() >= area[0] * 0.5:
-            out = Mask.from_full(m, "add")
-            if out is not None:
-                return out
-    return None
 
 
 # ---------------------------------------------------------------------- random graph perturbations
@@ -176,7 +150,11 @@ class RandomOps:
         if len(g.masks) < 2:
             return None
         n = int(self.rng.integers(1, min(3, len(g.masks) - 1) + 1))
-        gone = set(self.rng.choice(len(g.masks), n, replace=False).tolist())
+        fps = [i for i, m in enumerate(g.masks) if majority_label(m, self.gt)[0] == 0]
+        if fps and self.rng.random() < 0.5:  # false positives (a good delete)
+            gone = set(self.rng.permutation(fps)[:n].tolist())
+        else:
+            gone = set(self.rng.choice(len(g.masks), n, replace=False).tolist())
         return g.replace(m for i, m in enumerate(g.masks) if i not in gone)
 
     def add(self, g: SegGraph) -> Optional[SegGraph]:
@@ -201,39 +179,81 @@ class RandomOps:
         return None
 
 
-def candidate_graphs(root: SegGraph, gt: np.ndarray, rng: np.random.Generator, *, iterations: int = 3,
-                     branch: int = 3, max_graphs: int = 32, min_size: int = 250,
-                     extra: Optional[list[SegGraph]] = None) -> tuple[list[SegGraph], np.ndarray]:
-    """A random tree of perturbed graphs from ``root`` plus ``extra`` graphs (e.g. children that
-    the SO-Nets propose, as at inference) and the GT graph, and their targets 0.8·F + 0.2·F@.75
-    (the SGS-Net regression target)."""
+@dataclass
+class CandidateTree:
+    """SGS-Net's training graphs for one frame: each graph's parent (−1 for the roots), the
+    operation that made it and its target 0.8·F + 0.2·F@.75 (the regression target)."""
+
+    graphs: list[SegGraph]
+    parents: list[int]
+    ops: list[str]
+    targets: np.ndarray
+
+    def pairs(self) -> list[tuple[int, int, str]]:
+        """(child, parent, op) for every graph with a parent: the decisions the search makes."""
+        return [(c, p, self.ops[c]) for c, p in enumerate(self.parents) if p >= 0]
+
+
+Proposer = Callable[[SegGraph, str], list[SegGraph]]
+
+
+def candidate_tree(root: SegGraph, gt: np.ndarray, rng: np.random.Generator, *, propose: Optional[Proposer] = None,
+                   max_graphs: int = 32, min_size: int = 250, expand: int = 3) -> CandidateTree:
+    """Root, its children and some grandchildren, each a single operation away from its parent.
+
+    Children come from three sources, for every operation type: the SO-Nets' own proposals
+    (``propose(graph, op)``, what the search meets at inference), random operations that are
+    right or wrong about equally often (``RandomOps``), and single mistakes
+    (``rice_engine.data.mistakes``: a line cut through the centroid, a merge of touching
+    objects, a deletion, a false-positive blob). ``expand`` children are expanded once more
+    (the SO-Nets propose for the root and the first of them only: they are the costly part).
+    The ground-truth graph is added last (parent −1) unless it is already there.
+    """
+    from ..data.mistakes import KINDS, one_mistake
+
     ops = RandomOps(gt, rng, min_size)
-    graphs = [root]
+    graphs, parents, kinds = [root], [-1], ["root"]
     seen = {root.keyset}
-    for g in extra or []:
-        if g.keyset not in seen:
-            seen.add(g.keyset)
-            graphs.append(g)
-    leaves = [root]
-    for _ in range(iterations):
-        new_leaves = []
-        for leaf in leaves:
-            for _b in range(branch):
-                if len(graphs) >= max_graphs:
-                    break
-                c = ops.random_child(leaf)
-                if c is None or c.keyset in seen:
-                    continue
-                seen.add(c.keyset)
-                graphs.append(c)
-                new_leaves.append(c)
-        leaves = new_leaves or leaves
+
+    def add(child: Optional[SegGraph], parent: int, op: str) -> bool:
+        if child is None or child.keyset in seen or len(graphs) >= max_graphs:
+            return False
+        seen.add(child.keyset)
+        graphs.append(child)
+        parents.append(parent)
+        kinds.append(op)
+        return True
+
+    def children_of(idx: int, budget: int, use_sonets: bool) -> None:
+        g = graphs[idx]
+        made: list[tuple[str, SegGraph]] = []
+        for op in KINDS:
+            if propose is not None and use_sonets:
+                made += [(op, c) for c in propose(g, op)]
+            made.append((op, getattr(ops, op)(g)))
+            made.append((op, one_mistake(g, op, rng)))
+        order = rng.permutation(len(made))
+        n = 0
+        for k in order:
+            if n >= budget:
+                break
+            op, c = made[k]
+            n += add(c, idx, op)
+
+    per_root = max(1, (max_graphs - 1) * 2 // 3)
+    children_of(0, per_root, True)
+    first = list(range(1, len(graphs)))
+    rest = max_graphs - 1 - len(graphs)
+    for n, idx in enumerate(rng.permutation(first)[:expand]):  # the SO-Nets run on one of them (cost)
+        children_of(int(idx), max(1, rest // max(1, expand)), n == 0)
     gt_graph = SegGraph.from_labels(gt, min_size, root.edge_distance)
-    if gt_graph.keyset not in seen and gt_graph.masks:
+    if gt_graph.masks and gt_graph.keyset not in seen:
         graphs.append(gt_graph)
+        parents.append(-1)
+        kinds.append("gt")
     targets = np.array([graph_score_target(g.labels, gt) for g in graphs], dtype=np.float32)
-    return graphs, targets
+    return CandidateTree(graphs, parents, kinds, targets)
 
 
-__all__ = ["crop_labels", "split_target", "majority_label", "random_blob", "RandomOps", "candidate_graphs",
+__all__ = ["crop_labels", "split_target", "majority_label", "random_blob", "RandomOps", "CandidateTree", "candidate_tree",
            "masks_of"]

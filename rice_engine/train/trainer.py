@@ -32,7 +32,7 @@ from ..nets.config import NetConfig
 from ..nets.model import RiceNets, load_checkpoint, save_checkpoint
 from ..nets.node_encoder import pooled
 from ..refiner import resolve_device
-from .examples import (SPLIT_PROFILES, candidate_graphs, crop_labels, majority_label, masks_of, random_blob,
+from .examples import (SPLIT_PROFILES, candidate_tree, crop_labels, majority_label, masks_of, random_blob,
                        split_target)
 from .plot import plot_curves
 
@@ -51,12 +51,14 @@ class TrainConfig:
     log_every: int = 10
     max_split_masks: int = 16
     max_delete_masks: int = 16
-    max_graphs: int = 24
+    max_graphs: int = 32
     min_size: int = 250
     depth_noise: bool = True
     modality_tuning: bool = True
     rank_weight: float = 1.0  # RankNet term on top of the paper's BCE (the tree only compares scores)
-    so_net_children: bool = True  # stage 2 also scores children the SO-Nets propose (see so_net_children)
+    so_net_children: bool = True  # stage 2 also scores children the SO-Nets propose (see proposer)
+    pair_weight: float = 1.0  # parent-child ranking term, balanced by op and sign (parent_child_loss)
+    gt_root_share: float = 0.35  # stage-2 roots that are the ground truth (the rest: simulated initials)
     init: Optional[str] = None  # start from these weights (e.g. to retrain only stage 2)
     # SplitNet pixel loss: "balanced" (paper: BCE weighted by inverse class frequency) or "plain"
     # (mean BCE, as the reference code); see docs/method.md for the measured comparison.
@@ -334,95 +336,95 @@ class Trainer:
     def stage2_params(self) -> list[torch.nn.Parameter]:
         return list(self.nets.sgs.parameters())
 
-    def so_net_children(self, rgb: np.ndarray, xyz: np.ndarray, root: SegGraph, k: int = 8) -> list[SegGraph]:
-        """Children of ``root`` that the (frozen) SO-Nets propose, one perturbation each.
+    def proposer(self, enc, xyz: np.ndarray, gt: np.ndarray, k: int = 2):
+        """``propose(graph, op)``: up to ``k`` single-perturbation children of a graph that the
+        frozen SO-Nets propose with score ≥ 0.3 (lower than at inference, so borderline
+        proposals are seen too), plus one child drawn as at inference (3 perturbations ≥ 0.5).
 
-        SGS-Net decides between a graph and *these* at inference; random line splits alone are
-        easy to tell from good ones, the SplitNet splits along a wrong edge are not. The score
-        threshold is lower than at inference so borderline proposals are seen too."""
-        if not self.cfg.so_net_children:
-            return []
-        from ..encoding import FrameEncoder
-        from ..ops.graph_ops import OpContext
+        SGS-Net decides between a graph and *these* at inference: SplitNet's cuts along a
+        printed edge, DeleteNet's deletions, the Add op's candidates from a foreground that
+        reaches a few pixels past the objects (as every learned foreground does) or from the
+        table-plane estimate."""
+        import cv2
+
+        from ..ops.graph_ops import OpContext, Proposals
+        from ..refiner import Refiner
         from ..types import RefineParams
 
-        self.nets.eval()
-        enc = FrameEncoder(self.nets, rgb, xyz, device=self.device)
-        ctx = OpContext(enc, RefineParams(threshold=0.4, perturbations=1, min_size=self.cfg.min_size), None)
-        out: list[SegGraph] = []
-        for op in ("split", "merge"):
-            props = ctx.proposals(op, root, None)
-            good = np.flatnonzero(props.scores >= 0.4)
-            for i in self.rng.permutation(good)[: k // 2]:
-                one = type(props)(op, np.where(np.arange(len(props.scores)) == i, props.scores, 0.0), props.payloads)
-                child = ctx.make_child(root, one, self.rng)
+        if self.rng.random() < 0.5:
+            r = int(self.rng.integers(1, 10))
+            fg = cv2.dilate((gt > 0).astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+        else:
+            valid = np.isfinite(xyz).all(axis=2) & (xyz[..., 2] > 0)
+            fg = Refiner._estimate_foreground(xyz, valid)
+        seed = int(self.rng.integers(2**31))
+        low = OpContext(enc, RefineParams(threshold=0.3, perturbations=1, min_size=self.cfg.min_size, seed=seed), fg)
+        infer = OpContext(enc, RefineParams(threshold=0.5, perturbations=3, min_size=self.cfg.min_size, seed=seed), fg)
+
+        def propose(g: SegGraph, op: str) -> list[SegGraph]:
+            if op == "merge" and not g.touching:
+                return []
+            props = low.proposals(op, g, None)
+            out: list[SegGraph] = []
+            for i in self.rng.permutation(np.flatnonzero(props.scores >= 0.3))[:k]:
+                one = Proposals(op, np.where(np.arange(len(props.scores)) == i, props.scores, 0.0), props.payloads)
+                child = low.make_child(g, one, self.rng)
                 if child is not None:
                     out.append(child)
-        return out
+            child = infer.make_child(g, props, self.rng) if props.available(0.5) else None
+            if child is not None:
+                out.append(child)
+            return out
+
+        return propose
 
     def stage2_step(self) -> dict[str, float]:
-        from ..data.perturb import simulate_initial
+        from ..data.perturb import random_profile, simulate_initial
+        from ..encoding import FrameEncoder
 
-        cfg, n, s = self.cfg, self.nets, self.ncfg.crop
+        cfg, n = self.cfg, self.nets
         rgb, xyz, gt = self.source.sample()
-        hw = gt.shape
-        profiles = SPLIT_PROFILES + ("clean",)
-        init = simulate_initial(gt, profiles[int(self.rng.integers(len(profiles)))], rng=self.rng,
-                                depth=xyz[..., 2], rgb=rgb)
+        # roots: the ground truth (every child is worse), the simulated initial methods, and
+        # random mixtures of every kind of error (so every op is sometimes better, sometimes worse)
+        u = self.rng.random()
+        if u < cfg.gt_root_share:
+            init = gt
+        elif u < (1 + cfg.gt_root_share) / 2:
+            init = simulate_initial(gt, SPLIT_PROFILES[int(self.rng.integers(len(SPLIT_PROFILES)))], rng=self.rng,
+                                    depth=xyz[..., 2], rgb=rgb)
+        else:
+            init = simulate_initial(gt, random_profile(self.rng), rng=self.rng, depth=xyz[..., 2], rgb=rgb)
         root = SegGraph.from_labels(init, cfg.min_size, self.ncfg.edge_distance)
         if not root.masks:
-            root = SegGraph.from_labels(gt, 50, self.ncfg.edge_distance)
-        extra = self.so_net_children(rgb, xyz, root)
-        graphs, targets = candidate_graphs(root, gt, self.rng, max_graphs=cfg.max_graphs + len(extra),
-                                           min_size=cfg.min_size, extra=extra)
-        pad = self.ncfg.padding
-        items: dict[object, Item] = {}
-        unions: dict[tuple[bytes, bytes], Mask] = {}
-
-        def union(a: Mask, b: Mask) -> Mask:
-            k = (a.key, b.key)
-            if k not in unions:
-                unions[k] = a.union(b)
-            return unions[k]
-
-        for g in graphs:
-            for m in g.masks:
-                if m.key not in items:
-                    items[m.key] = mask_item(m, m.key, s, pad, False)
-            for i, j in g.edges:
-                u = union(g.masks[i], g.masks[j])
-                if u.key not in items:
-                    items[u.key] = mask_item(u, u.key, s, pad, False)
-            bk = ("bg", g.foreground_key)
-            if bk not in items:
-                items[bk] = bg_item(g, bk, s)
-        keys = list(items)
+            root = SegGraph.from_labels(gt, cfg.min_size, self.ncfg.edge_distance)
+        # the frozen networks encode every crop once, for the SO-Nets' proposals and SGS-Net alike
         n.eval()
-        n.backbone.modality_tuning = cfg.modality_tuning  # frozen, as tuned in stage 1
-        with torch.no_grad():
-            feats = n.frame_features(self._tensors(rgb))
-            offsets = n.backbone.level_offsets(hw)
-            pooled_parts = []
-            for start in range(0, len(keys), 64):
-                part = [items[k] for k in keys[start:start + 64]]
-                feat, xyz_t, msk = crop_tensors(feats, xyz, part, hw, s, offsets)
-                pooled_parts.append(pooled(n.streams(feat, xyz_t, msk)))
-            pf = [torch.cat([p[i] for p in pooled_parts]) for i in range(3)]
-        n.sgs.train()
-        emb = n.sgs.embed(pf)
-        index = {k: i for i, k in enumerate(keys)}
+        n.backbone.modality_tuning = False  # inference runs the pretrained backbone
+        enc = FrameEncoder(n, rgb, xyz, device=self.device, chunk=8, keep_pooled=True)
+        propose = self.proposer(enc, xyz, gt) if cfg.so_net_children else None
+        tree = candidate_tree(root, gt, self.rng, propose=propose, max_graphs=cfg.max_graphs, min_size=cfg.min_size)
+        graphs, targets = tree.graphs, tree.targets
+        store = enc.ensure([r for g in graphs for r in enc.graph_items(g)])
+        keys: dict[object, int] = {}
         vi, ei_rows, src, dst, ng = [], [], [], [], []
+
+        def index(key: object) -> int:
+            return keys.setdefault(key, len(keys))
+
         for gi, g in enumerate(graphs):
             base = len(vi)
-            vi.append(index[("bg", g.foreground_key)])
-            vi.extend(index[m.key] for m in g.masks)
+            vi.append(index(enc.bg_key(g)))
+            vi.extend(index(m.key) for m in g.masks)
             ng.extend([gi] * (len(g.masks) + 1))
             for i, j in g.edges:
-                k = index[union(g.masks[i], g.masks[j]).key]
+                k = index(enc.pair_key(g.masks[i], g.masks[j]))
                 ei_rows += [k, k]
                 src += [base + 1 + i, base + 1 + j]
                 dst += [base + 1 + j, base + 1 + i]
         dev = self.device
+        pf = [torch.stack([store[key].pooled[p] for key in keys]).to(dev) for p in range(3)]
+        n.sgs.train()
+        emb = n.sgs.embed(pf)
         v = emb[torch.tensor(vi, device=dev)]
         e = emb[torch.tensor(ei_rows, device=dev, dtype=torch.int64)] if ei_rows else emb.new_zeros((0, emb.shape[1]))
         ei = torch.tensor([src, dst], dtype=torch.int64, device=dev).reshape(2, -1)
@@ -431,6 +433,9 @@ class Trainer:
         loss = F.binary_cross_entropy_with_logits(logits, tgt)
         if cfg.rank_weight > 0 and len(graphs) > 1:
             loss = loss + cfg.rank_weight * pairwise_rank_loss(logits, tgt)
+        pairs = tree.pairs()
+        if cfg.pair_weight > 0 and pairs:
+            loss = loss + cfg.pair_weight * parent_child_loss(logits, tgt, pairs)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -439,6 +444,9 @@ class Trainer:
         out = {"loss": float(loss.detach()), "mae": float(np.abs(pred - targets).mean()), "graphs": len(graphs)}
         if len(graphs) > 2 and np.std(targets) > 1e-6 and np.std(pred) > 1e-9:
             out["spearman"] = float(_spearman(pred, targets))
+        decided = [(c, p) for c, p, _ in pairs if abs(targets[c] - targets[p]) > 0.005]
+        if decided:  # the search's decisions: does SGS-Net order child and parent as the targets do?
+            out["pair_acc"] = float(np.mean([(pred[c] > pred[p]) == (targets[c] > targets[p]) for c, p in decided]))
         return out
 
     # -- loops -------------------------------------------------------------------------
@@ -520,6 +528,24 @@ def pairwise_rank_loss(logits: torch.Tensor, target: torch.Tensor, min_gap: floa
         return logits.sum() * 0.0
     w = dt.abs()[mask]
     return (F.softplus(-dz[mask] * torch.sign(dt[mask])) * w).sum() / w.sum()
+
+
+def parent_child_loss(logits: torch.Tensor, target: torch.Tensor, pairs: list[tuple[int, int, str]],
+                      min_gap: float = 0.005) -> torch.Tensor:
+    """RankNet loss on (child, parent) pairs — exactly the comparisons the search makes —
+    balanced by operation and by the sign of the change: each (op, better/worse) group weighs
+    the same, so that neither the op type nor "changes usually help" can stand in for judging
+    the graph."""
+    groups: dict[tuple[str, bool], list[torch.Tensor]] = {}
+    for c, p, op in pairs:
+        dt = float(target[c] - target[p])
+        if abs(dt) <= min_gap:
+            continue
+        sign = 1.0 if dt > 0 else -1.0
+        groups.setdefault((op, dt > 0), []).append(F.softplus(-(logits[c] - logits[p]) * sign))
+    if not groups:
+        return logits.sum() * 0.0
+    return torch.stack([torch.stack(v).mean() for v in groups.values()]).mean()
 
 
 def _spearman(a: np.ndarray, b: np.ndarray) -> float:

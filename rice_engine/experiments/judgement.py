@@ -1,0 +1,207 @@
+"""``prefers-truth``: does SGS-Net rank the ground truth above segmentations with one mistake?
+
+Per frame, the ground truth (its masks of at least ``min_size`` px, as the engine would hold
+them) is scored beside
+
+* single-mistake copies of it (``rice_engine.data.mistakes``): a split along a random line
+  through an object's centroid (both parts ≥ 20 %), a merge of two touching objects, one
+  object deleted, a false-positive blob on the background;
+* the ground truth with each proposal of the SO-Nets applied alone, as the search would meet
+  them from this root: every SplitNet split and merge, DeleteNet deletion and Add candidate
+  whose SO-Net score reaches the threshold.
+
+The truth *wins* a pair when the search would keep it: the candidate does not score more than
+``margin`` above it (the tree's acceptance rule). Proposals that truly improve on the kept
+truth (it can lack an object under ``min_size`` px, which Add may restore) are counted apart and
+left out of the win shares. Over all candidates and the truths, the Spearman correlation
+between SGS-Net's score and the true 0.8·F + 0.2·F@.75 is reported too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any, Optional
+
+import numpy as np
+from tqdm import tqdm
+
+from ..data.mistakes import KINDS, one_mistake
+from ..metrics import graph_score_target
+from ..types import RefineParams
+from .paper import frame_foreground
+
+PROPOSAL_KINDS = ("splitnet", "merge-splitnet", "deletenet", "add-deletenet")
+_OP_OF = dict(zip(PROPOSAL_KINDS, ("split", "merge", "delete", "add")))
+
+
+def _proposal_children(ctx, g, threshold: float) -> list[tuple[str, Any]]:
+    from ..ops.graph_ops import Proposals
+
+    out = []
+    for kind in PROPOSAL_KINDS:
+        op = _OP_OF[kind]
+        if op == "add" and ctx.foreground is None:
+            continue
+        props = ctx.proposals(op, g, None)
+        for i in np.flatnonzero(props.scores >= threshold):
+            one = Proposals(op, np.where(np.arange(len(props.scores)) == i, props.scores, 0.0), props.payloads)
+            child = ctx.make_child(g, one, np.random.default_rng(int(i)))
+            if child is not None:
+                out.append((kind, child))
+    return out
+
+
+def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, repeats: int = 3,
+                      foreground: str = "estimate", seed: int = 0) -> dict[str, Any]:
+    """``repeats`` single mistakes of each kind per frame, plus every SO-Net proposal."""
+    from ..encoding import FrameEncoder
+    from ..graph import SegGraph
+    from ..ops.graph_ops import OpContext
+    from ..tree import score_graphs
+
+    p = refiner.resolve_params(params)
+    margin = p.margin or 0.0
+    rng = np.random.default_rng(seed)
+    wins: dict[str, list[bool]] = {k: [] for k in KINDS + PROPOSAL_KINDS}
+    improving: dict[str, int] = dict.fromkeys(PROPOSAL_KINDS, 0)
+    gaps: dict[str, list[float]] = {k: [] for k in KINDS + PROPOSAL_KINDS}  # candidate − truth, SGS-Net
+    all_sgs: list[float] = []
+    all_true: list[float] = []
+    per_frame = []
+    for name, frame, gt in tqdm(frames, desc="prefers-truth", unit="frame"):
+        truth = SegGraph.from_labels(gt, p.min_size, refiner.config.edge_distance)
+        if not truth.masks:
+            continue
+        xyz = frame.point_cloud()
+        valid = np.isfinite(xyz).all(axis=2) & (xyz[..., 2] > 0)
+        fg = frame_foreground(foreground, gt)
+        if fg is None:
+            fg = refiner._estimate_foreground(xyz, valid)
+        enc = FrameEncoder(refiner.nets, frame.rgb, xyz, device=refiner._device, chunk=refiner.chunk)
+        ctx = OpContext(enc, replace(p, seed=seed), fg)
+        cands: list[tuple[str, Any]] = []
+        for kind in KINDS:
+            for _ in range(repeats):
+                kw = {"allowed": gt == 0} if kind == "add" else {}
+                c = one_mistake(truth, kind, rng, **kw)
+                if c is not None:
+                    cands.append((kind, c))
+        cands += _proposal_children(ctx, truth, p.threshold)
+        graphs = [truth] + [c for _, c in cands]
+        sgs = np.array(score_graphs(ctx, graphs, [None] * len(graphs), expandable=False))
+        true = np.array([graph_score_target(g.labels, gt) for g in graphs])
+        all_sgs += sgs.tolist()
+        all_true += true.tolist()
+        row = {"frame": name, "truth_sgs": float(sgs[0]), "truth_true": float(true[0]), "candidates": []}
+        for (kind, _), s, t in zip(cands, sgs[1:], true[1:]):
+            row["candidates"].append({"kind": kind, "sgs": float(s), "true": float(t)})
+            if kind in improving and t > true[0]:
+                improving[kind] += 1
+                continue
+            wins[kind].append(bool(s <= sgs[0] + margin))
+            gaps[kind].append(float(s - sgs[0]))
+        per_frame.append(row)
+    from scipy.stats import spearmanr
+
+    rho = spearmanr(all_sgs, all_true).statistic if len(all_sgs) > 2 else float("nan")
+    flat = [w for k in wins for w in wins[k]]
+    mistakes = [w for k in KINDS for w in wins[k]]
+    return {"margin": margin, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
+            "repeats": repeats,
+            "kinds": {k: {"pairs": len(v), "truth_wins": float(np.mean(v)) if v else float("nan"),
+                          "median_gap": float(np.median(gaps[k])) if gaps[k] else float("nan")}
+                      for k, v in wins.items()},
+            "improving_proposals": improving,
+            "overall": {"pairs": len(flat), "truth_wins": float(np.mean(flat)) if flat else float("nan")},
+            "mistakes_overall": {"pairs": len(mistakes),
+                                 "truth_wins": float(np.mean(mistakes)) if mistakes else float("nan")},
+            "spearman": float(rho), "per_frame": per_frame}
+
+
+def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:
+    lines = [f"### Prefers the truth ({r['frames']} frames, foreground: {r['foreground']}, "
+             f"margin {r['margin']:.3f}, threshold {r['threshold']:.2f})", "",
+             "| candidate | pairs | truth wins | median SGS-Net gap (candidate − truth) |", "|---|---|---|---|"]
+    for k, v in r["kinds"].items():
+        win = "–" if v["pairs"] == 0 else f"{100 * v['truth_wins']:.1f} %"
+        gap = "–" if v["pairs"] == 0 else f"{v['median_gap']:+.3f}"
+        lines.append(f"| {k} | {v['pairs']} | {win} | {gap} |")
+    m, o = r["mistakes_overall"], r["overall"]
+    lines += [f"| single mistakes | {m['pairs']} | {100 * m['truth_wins']:.1f} % | |",
+              f"| **all** | {o['pairs']} | **{100 * o['truth_wins']:.1f} %** | |", "",
+              f"Spearman (SGS-Net score vs true 0.8·F + 0.2·F@.75, all candidates and truths): {r['spearman']:.3f}. "
+              f"Proposals that truly improve on the kept truth (left out): "
+              + ", ".join(f"{k} {n}" for k, n in r["improving_proposals"].items()) + "", ""]
+    return lines
+
+
+def auroc(positive: list[float], negative: list[float]) -> float:
+    """P(a positive scores above a negative), ties counting half (the Mann–Whitney U statistic)."""
+    if not positive or not negative:
+        return float("nan")
+    from scipy.stats import mannwhitneyu
+
+    return float(mannwhitneyu(positive, negative).statistic / (len(positive) * len(negative)))
+
+
+def run_cut_depth(refiner, frames, params: Optional[RefineParams] = None,
+                  methods: tuple[str, ...] = ("truth", "uoisnet3d", "pointgroup")) -> dict[str, Any]:
+    """Does the surface along a proposed cut tell right splits from wrong ones?
+
+    Every SplitNet proposal (score ≥ threshold) from the ground truth and from simulated initial
+    segmentations is applied alone; it is *right* if it raises the true 0.8·F + 0.2·F@.75.
+    Feature: ``geometry.cut_discontinuity`` between its two largest pieces."""
+    from ..encoding import FrameEncoder
+    from ..geometry import cut_discontinuity
+    from ..graph import SegGraph
+    from ..ops.graph_ops import OpContext
+    from ..tree import score_graphs
+    from .paper import engine_view, initial_segmentation
+
+    p = refiner.resolve_params(params)
+    right: list[float] = []
+    wrong: list[float] = []
+    rows = []
+    for idx, (name, frame, gt) in enumerate(tqdm(frames, desc="cut-depth", unit="frame")):
+        xyz = frame.point_cloud()
+        enc = FrameEncoder(refiner.nets, frame.rgb, xyz, device=refiner._device, chunk=refiner.chunk)
+        ctx = OpContext(enc, p, None)
+        for method in methods:
+            init = engine_view(initial_segmentation(method, frame, gt, idx), p.min_size)
+            g = SegGraph.from_labels(init, p.min_size, refiner.config.edge_distance)
+            base = graph_score_target(g.labels, gt)
+            props = ctx.proposals("split", g, None)
+            picks = np.flatnonzero(props.scores >= p.threshold)
+            children = []
+            for i in picks:
+                masks = list(g.masks)
+                masks[i:i + 1] = props.payloads[i]
+                children.append(g.replace(masks))
+            sgs = score_graphs(ctx, [g] + children, [None] * (len(children) + 1), expandable=False)
+            for i, child, s in zip(picks, children, sgs[1:]):
+                pieces = sorted(props.payloads[i], key=lambda m: -m.area)[:2]
+                d = cut_discontinuity(xyz, pieces[0].full(g.hw), pieces[1].full(g.hw))
+                gain = graph_score_target(child.labels, gt) - base
+                rows.append({"frame": name, "method": method, "score": float(props.scores[i]),
+                             "discontinuity_m": d, "gain": float(gain), "sgs_gap": float(s - sgs[0]),
+                             "parent_masks": len(g.masks)})
+                if d is not None and abs(gain) > 0.005:
+                    (right if gain > 0 else wrong).append(d)
+    taus = (0.002, 0.004, 0.006, 0.01, 0.02)
+    return {"right": len(right), "wrong": len(wrong), "auroc": auroc(right, wrong),
+            "median_right_m": float(np.median(right)) if right else float("nan"),
+            "median_wrong_m": float(np.median(wrong)) if wrong else float("nan"),
+            "keep_rates": {str(t): {"right_kept": float(np.mean(np.array(right) >= t)) if right else float("nan"),
+                                    "wrong_kept": float(np.mean(np.array(wrong) >= t)) if wrong else float("nan")}
+                           for t in taus},
+            "proposals": rows}
+
+
+def markdown_cut_depth(r: dict[str, Any]) -> list[str]:
+    lines = [f"### Surface discontinuity along SplitNet's cuts ({r['right']} right, {r['wrong']} wrong splits)", "",
+             f"AUROC (discontinuity separates right from wrong): {r['auroc']:.3f}; median right "
+             f"{1000 * r['median_right_m']:.1f} mm, wrong {1000 * r['median_wrong_m']:.1f} mm.", "",
+             "| keep a split if ≥ | right kept | wrong kept |", "|---|---|---|"]
+    for t, v in r["keep_rates"].items():
+        lines.append(f"| {1000 * float(t):.0f} mm | {100 * v['right_kept']:.0f} % | {100 * v['wrong_kept']:.0f} % |")
+    return lines + [""]
