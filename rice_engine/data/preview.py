@@ -96,6 +96,69 @@ def profile_sheet(frames: Sequence[Path], profiles: Sequence[str], seed: int = 0
     return _stack([_row(f, list(profiles), seed + k, cell_width, False) for k, f in enumerate(frames)])
 
 
+def _data_cells(rgb: np.ndarray, depth: Optional[np.ndarray], gt: Optional[np.ndarray], name: str,
+                cell_width: int) -> list[np.ndarray]:
+    """RGB | depth | ground truth cells of one frame, captioned, each ``cell_width`` wide."""
+    h, w = rgb.shape[:2]
+    ch = int(round(h * cell_width / w))
+    gt = np.zeros((h, w), np.uint16) if gt is None else gt
+    depth = np.zeros((h, w), np.float32) if depth is None else depth
+    ok = np.isfinite(depth) & (depth > 0)
+    fg = gt > 0
+    holes = f", {100 * (1 - ok[fg].mean()):.0f}% holes on objects" if fg.any() else ""
+    rng_txt = f"{depth[ok].min():.2f}-{depth[ok].max():.2f} m{holes}" if ok.any() else "no valid depth"
+    n_gt = len(np.unique(gt)) - int((gt == 0).any())
+    items = [(rgb, name, cv2.INTER_AREA), (colour_depth(depth), f"depth {rng_txt}", cv2.INTER_NEAREST),
+             (colour_labels(gt, rgb), f"ground truth: {n_gt} objects", cv2.INTER_NEAREST)]
+    return [_caption(cv2.resize(img, (cell_width, ch), interpolation=interp), cap) for img, cap, interp in items]
+
+
+def comparison_sheet(frames: Sequence[Path], real: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray]],
+                     cell_width: int = 240) -> np.ndarray:
+    """uint8 RGB, a row per pair: synthetic RGB | depth | labels, then a real frame's RGB | depth | labels.
+
+    ``real``: (caption, rgb uint8 H×W×3, depth float32 m H×W, labels uint16 H×W); rows repeat the real
+    frames when there are fewer of them than synthetic ones.
+    """
+    rows = []
+    for k, f in enumerate(frames):
+        frame, gt, _ = read_frame(f)
+        left = _data_cells(frame.rgb, frame.depth, gt, f"synthetic {f.parent.name}/{f.name}", cell_width)
+        row = np.concatenate(left, axis=1)
+        if real:
+            cap, rgb, depth, lab = real[k % len(real)]
+            right = np.concatenate(_data_cells(rgb, depth, lab, cap, cell_width), axis=1)
+            if right.shape[0] != row.shape[0]:
+                right = cv2.resize(right, (right.shape[1], row.shape[0]), interpolation=cv2.INTER_AREA)
+            gap = np.full((row.shape[0], 6, 3), 255, np.uint8)
+            row = np.concatenate([row, gap, right], axis=1)
+        rows.append(row)
+    return _stack(rows)
+
+
+def write_comparison_sheet(root: Path, real_root: Path, out: Path, frames: int = 4, cell_width: int = 240,
+                           real_format: str = "auto") -> Path:
+    """Synthetic frames under ``root`` beside real labelled frames under ``real_root`` (any format
+    ``rice_engine.data.loaders`` reads: YCB-Video, OCID, OSD, frame folders); the real frames are only
+    drawn into the sheet. JPEG by suffix keeps it small."""
+    from .loaders import list_samples
+
+    picked = pick_frames(Path(root), frames)
+    refs = list_samples(real_root, real_format)
+    if not refs:
+        raise InputError("compare", f"no labelled frames under {real_root}")
+    idx = np.linspace(0, len(refs) - 1, min(frames, len(refs))).round().astype(int)
+    real = []
+    for i in idx:
+        s = refs[int(i)].load()
+        real.append((f"real {s.name}", s.frame.rgb, s.frame.depth, s.labels))
+    sheet = comparison_sheet(picked, real, cell_width)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    io.write_rgb(out, sheet)
+    return out
+
+
 def write_contact_sheet(root: Path, out: Path, frames: int = 4, profile: str = "uoisnet3d", seed: int = 0,
                         cell_width: int = 320) -> Path:
     """Pick frames under ``root``, draw the sheet and write it (PNG or JPEG by suffix).

@@ -32,6 +32,11 @@ by ``z = far·near / (far − (far − near)·d)``.
 
 Determinism: a scene's random stream is ``SeedSequence([seed, split, index])``,
 so the output does not depend on the number of workers or on resuming.
+
+Styles: everything above is ``style="default"`` (unchanged output for a given seed).
+``style="realistic"`` (``rice_engine.data.realistic``) builds tabletop scenes as robots see them from
+the asset cache of ``rice data assets``, generated packaging and some of the objects above, with the
+intrinsics and depth/colour defects of common RGB-D sensors (``rice_engine.data.sensors``).
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ from .frame_format import META, write_frame
 
 GENERATOR_VERSION = 1
 SPLITS = {"train": 0, "test": 1}
+STYLES = ("default", "realistic")
 RANDOM_URDF_SPLIT = {"train": range(0, 900), "test": range(900, 1000)}
 
 # name → (visual obj, collision obj or None for the visual's convex hull, split, (min, max) size in m)
@@ -110,8 +116,15 @@ class SynthConfig:
     exposure_target: tuple[float, float] = (190.0, 245.0)  # 95th-percentile luminance after auto-exposure
     settle_steps: int = 300
     kind_weights: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_KIND_WEIGHTS))
+    # "default" (the scenes above) or "realistic" (rice_engine.data.realistic: scanned products, packaging,
+    # photo-textured tables, sensor intrinsics and depth/colour defects); only realistic reads the two below
+    style: str = "default"
+    assets: Optional[str] = None  # asset cache (rice data assets); None = the default cache, "none" = no assets
+    sensors: Optional[tuple[str, ...]] = None  # sensor models to draw from (None = all, see sensors.SENSORS)
 
     def __post_init__(self) -> None:
+        if self.style not in STYLES:
+            raise ValueError(f"style must be one of {STYLES}, got {self.style!r}")
         if self.split not in SPLITS:
             raise ValueError(f"split must be one of {sorted(SPLITS)}, got {self.split!r}")
         if not 1 <= self.min_objects <= self.max_objects:
@@ -120,7 +133,11 @@ class SynthConfig:
             raise ValueError("views must be >= 1 and images at least 8×8")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if self.style == "default":  # the default style's synth_config.json stays as it was
+            for k in ("style", "assets", "sensors"):
+                d.pop(k)
+        return d
 
 
 # --------------------------------------------------------------------------- small helpers
@@ -732,6 +749,11 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path) -> dict[str, Any]:
     """Simulate and render scene ``index`` into ``out/scene_XXXXXX``; returns a summary."""
     import pybullet as p
     from pybullet_utils import bullet_client
+
+    if cfg.style == "realistic":
+        from .realistic import generate_realistic_scene
+
+        return generate_realistic_scene(cfg, index, out)
 
     rng = scene_rng(cfg.seed, cfg.split, index)
     intr = tiny_intrinsics(cfg.width, cfg.height, cfg.fov_deg)
