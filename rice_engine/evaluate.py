@@ -265,6 +265,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--threshold", type=float, default=None, help="SO-Net threshold (default: the checkpoint's)")
     g.add_argument("--margin", type=float, default=None,
                    help="how far a child must score above its parent (default: the checkpoint's)")
+    g.add_argument("--add-margin", type=float, default=None,
+                   help="the margin for children of the Add op (default: the checkpoint's)")
     g.add_argument("--min-cut-step", type=float, default=None,
                    help="metres: a split needs this surface step along its cut (default: the checkpoint's; 0 = off)")
     p.set_defaults(func=_run)
@@ -282,7 +284,7 @@ def _run_experiments(args: argparse.Namespace) -> int:
     out = run_experiments(names, args.data, args.format, weights=args.weights,
                           methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                           seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=args.figures_dir,
-                          foreground=args.foreground, params=RefineParams(threshold=args.threshold, margin=args.margin,
+                          foreground=args.foreground, params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
                                                                     min_cut_step=args.min_cut_step))
     md = markdown(out)
     print(md)

@@ -58,6 +58,7 @@ class Refiner:
         # how far a child must score above its parent to be kept: calibrated per checkpoint on
         # validation frames (model card); 0 (the paper's strict "better than the parent") otherwise
         self.default_margin = float(self.meta.get("margin", 0.0))
+        self.default_add_margin = self.meta.get("add_margin")  # None: the margin
         # the smallest surface step (m) along a split's cut: calibrated per checkpoint; 0 = no check
         self.default_min_cut_step = float(self.meta.get("min_cut_step", 0.0))
 
@@ -275,6 +276,9 @@ class Refiner:
             params = dataclasses.replace(params, threshold=self.default_threshold)
         if params.margin is None:
             params = dataclasses.replace(params, margin=self.default_margin)
+        if params.add_margin is None:
+            add = self.default_add_margin
+            params = dataclasses.replace(params, add_margin=float(params.margin if add is None else add))
         if params.min_cut_step is None:
             params = dataclasses.replace(params, min_cut_step=self.default_min_cut_step)
         return params

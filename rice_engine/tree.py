@@ -111,6 +111,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     stats = TreeStats()
     use_sgs = p.use_sgs
     margin = p.margin or 0.0  # unresolved (None): the paper's strict comparison
+    add_margin = margin if p.add_margin is None else p.add_margin
     # Uncached mode reproduces the reference implementation's work pattern as the baseline: every
     # graph built and encoded from scratch, all SO-Nets run on each expanded leaf, the parent
     # re-scored in each comparison. The results are the same as in cached mode (asserted by the tests).
@@ -180,7 +181,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             else:
                 scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
             for (op, child), s in zip(children, scores):
-                if use_sgs and not s > leaf.score + margin:
+                if use_sgs and not s > leaf.score + (add_margin if op == "add" else margin):
                     stats.rejected += 1
                     rejected.add(child.keyset)
                     continue

@@ -195,6 +195,9 @@ class RefineParams:
     # a child is kept only if SGS-Net scores it more than ``margin`` above its parent;
     # None: the checkpoint's calibrated value (0 for checkpoints that carry none: the paper's rule)
     margin: Optional[float] = None
+    # the same for children made by the Add op (SGS-Net scores added masks too high on real
+    # frames: fragments of objects, unlabelled clutter); None: the checkpoint's (else ``margin``)
+    add_margin: Optional[float] = None
     # a split is proposed only where the surfaces on the two sides of its cut lie at least this far
     # apart (metres: a depth step or a crease; a printed edge has none); None: the checkpoint's
     # calibrated value (0 = no check, for checkpoints that carry none)
@@ -225,12 +228,15 @@ class RefineParams:
             if not 0.0 <= float(self.threshold) <= 1.0:
                 raise InputError("params.threshold", f"must lie in [0, 1], got {self.threshold}")
             self.threshold = float(self.threshold)
-        if self.margin is not None:
-            if isinstance(self.margin, bool) or not isinstance(self.margin, (int, float, np.floating)):
-                raise InputError("params.margin", f"expected a number, got {self.margin!r}")
-            if not -1.0 <= float(self.margin) <= 1.0:
-                raise InputError("params.margin", f"must lie in [-1, 1], got {self.margin}")
-            self.margin = float(self.margin)
+        for name in ("margin", "add_margin"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)):
+                raise InputError(f"params.{name}", f"expected a number, got {v!r}")
+            if not -1.0 <= float(v) <= 1.0:
+                raise InputError(f"params.{name}", f"must lie in [-1, 1], got {v}")
+            setattr(self, name, float(v))
         if self.min_cut_step is not None:
             if isinstance(self.min_cut_step, bool) or not isinstance(self.min_cut_step, (int, float, np.floating)):
                 raise InputError("params.min_cut_step", f"expected a number of metres, got {self.min_cut_step!r}")

@@ -316,7 +316,9 @@ def test_sigterm_under_load_drains_and_loses_nothing(served) -> None:
     assert led["refusal_without_retry_hint"] == 0
     finished_in_drain = [o for o in by_id.values() if o.category == "ok" and o.t_sent < t_sig < o.t_done]
     assert finished_in_drain, "no request in flight at SIGTERM finished during the drain"
-    late = [o for o in by_id.values() if o.t_sent > t_sig + 0.2]
+    # sent once the server has had a moment to handle the signal (it flips within milliseconds; how
+    # long after SIGTERM the load generator next sends depends on when in-flight requests finish)
+    late = [o for o in by_id.values() if o.t_sent > t_sig + 0.03]
     assert late and all(o.category in ("draining", "transport") for o in late), {o.category for o in late}
     assert probes.get("rest") == (503, "draining") and probes.get("grpc") == ("UNAVAILABLE", "draining"), probes
     assert probes.get("retry")

@@ -11,7 +11,9 @@ them) is scored beside
   whose SO-Net score reaches the threshold.
 
 The truth *wins* a pair when the search would keep it: the candidate does not score more than
-``margin`` above it (the tree's acceptance rule). Proposals that truly improve on the kept
+``margin`` (``add_margin`` for added masks) above it (the tree's acceptance rule). SplitNet's
+proposals are those that pass the surface-step check (``min_cut_step``); the line splits are
+judged by SGS-Net alone. Proposals that truly improve on the kept
 truth (it can lack an object under ``min_size`` px, which Add may restore) are counted apart and
 left out of the win shares. Over all candidates and the truths, the Spearman correlation
 between SGS-Net's score and the true 0.8·F + 0.2·F@.75 is reported too.
@@ -61,6 +63,7 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
 
     p = refiner.resolve_params(params)
     margin = p.margin or 0.0
+    add_margin = margin if p.add_margin is None else p.add_margin
     rng = np.random.default_rng(seed)
     wins: dict[str, list[bool]] = {k: [] for k in KINDS + PROPOSAL_KINDS}
     improving: dict[str, int] = dict.fromkeys(PROPOSAL_KINDS, 0)
@@ -98,7 +101,7 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
             if kind in improving and t > true[0]:
                 improving[kind] += 1
                 continue
-            wins[kind].append(bool(s <= sgs[0] + margin))
+            wins[kind].append(bool(s <= sgs[0] + (add_margin if kind in ("add", "add-deletenet") else margin)))
             gaps[kind].append(float(s - sgs[0]))
         per_frame.append(row)
     from scipy.stats import spearmanr
@@ -106,7 +109,7 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
     rho = spearmanr(all_sgs, all_true).statistic if len(all_sgs) > 2 else float("nan")
     flat = [w for k in wins for w in wins[k]]
     mistakes = [w for k in KINDS for w in wins[k]]
-    return {"margin": margin, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
+    return {"margin": margin, "add_margin": add_margin, "min_cut_step": p.min_cut_step, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
             "repeats": repeats,
             "kinds": {k: {"pairs": len(v), "truth_wins": float(np.mean(v)) if v else float("nan"),
                           "median_gap": float(np.median(gaps[k])) if gaps[k] else float("nan")}
@@ -120,7 +123,8 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
 
 def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:
     lines = [f"### Prefers the truth ({r['frames']} frames, foreground: {r['foreground']}, "
-             f"margin {r['margin']:.3f}, threshold {r['threshold']:.2f})", "",
+             f"margin {r['margin']:.3f}, add margin {r.get('add_margin', r['margin']):.3f}, surface step "
+             f"{1000 * (r.get('min_cut_step') or 0):.0f} mm, threshold {r['threshold']:.2f})", "",
              "| candidate | pairs | truth wins | median SGS-Net gap (candidate − truth) |", "|---|---|---|---|"]
     for k, v in r["kinds"].items():
         win = "–" if v["pairs"] == 0 else f"{100 * v['truth_wins']:.1f} %"
