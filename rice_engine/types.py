@@ -222,27 +222,20 @@ class RefineParams:
         _int("max_edges", 0, 10**8)
         _int("seed", 0, 2**63 - 1)
         _int("min_size", 1, 10**7)
-        if self.threshold is not None:
-            if isinstance(self.threshold, bool) or not isinstance(self.threshold, (int, float, np.floating)):
-                raise InputError("params.threshold", f"expected a number, got {self.threshold!r}")
-            if not 0.0 <= float(self.threshold) <= 1.0:
-                raise InputError("params.threshold", f"must lie in [0, 1], got {self.threshold}")
-            self.threshold = float(self.threshold)
-        for name in ("margin", "add_margin"):
+        def _num(name: str, lo: float, hi: float, unit: str = "") -> None:  # optional number in [lo, hi]
             v = getattr(self, name)
             if v is None:
-                continue
+                return
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)):
-                raise InputError(f"params.{name}", f"expected a number, got {v!r}")
-            if not -1.0 <= float(v) <= 1.0:
-                raise InputError(f"params.{name}", f"must lie in [-1, 1], got {v}")
+                raise InputError(f"params.{name}", f"expected a number{unit}, got {v!r}")
+            if not lo <= float(v) <= hi:
+                raise InputError(f"params.{name}", f"must lie in [{lo:g}, {hi:g}]{unit}, got {v}")
             setattr(self, name, float(v))
-        if self.min_cut_step is not None:
-            if isinstance(self.min_cut_step, bool) or not isinstance(self.min_cut_step, (int, float, np.floating)):
-                raise InputError("params.min_cut_step", f"expected a number of metres, got {self.min_cut_step!r}")
-            if not 0.0 <= float(self.min_cut_step) <= 1.0:
-                raise InputError("params.min_cut_step", f"must lie in [0, 1] metres, got {self.min_cut_step}")
-            self.min_cut_step = float(self.min_cut_step)
+
+        _num("threshold", 0.0, 1.0)
+        _num("margin", -1.0, 1.0)
+        _num("add_margin", -1.0, 1.0)
+        _num("min_cut_step", 0.0, 1.0, " (metres)")
         if self.deadline_ms is not None:
             if isinstance(self.deadline_ms, bool) or not isinstance(self.deadline_ms, (int, float, np.floating)):
                 raise InputError("params.deadline_ms", f"expected a number of milliseconds, got {self.deadline_ms!r}")
