@@ -7,12 +7,16 @@ out = RestClient("http://127.0.0.1:8080").refine(rgb="rgb.png", depth="depth.png
                                                  depth_scale=0.0001, seed=0)
 out.labels        # uint16 H×W, ids 1..N
 out.uncertainty   # float32 H×W in [0, 1]
+q = RestClient("http://127.0.0.1:8080").score(rgb="rgb.png", depth="depth.png", labels="initial.png",
+                                              intrinsics=(1066.778, 1067.487, 312.9869, 241.3109),
+                                              depth_scale=0.0001)
+q.score           # SGS-Net's quality estimate in [0, 1]; q.objects[i]["keep"], q.missed, q.missed_labels
 ```
 
 Inputs: ``rgb`` uint8 H×W×3 or a PNG/JPEG path; ``depth`` float32 metres H×W
 (sent exactly: .npy / RAW float32), uint16 PNG units, or a PNG/.npy path;
-``xyz`` float32 H×W×3; ``initial`` integer H×W or a PNG path; ``foreground``
-bool H×W or a PNG path. Failures raise :class:`RiceError` with the HTTP
+``xyz`` float32 H×W×3; ``initial`` / ``labels`` integer H×W or a PNG path;
+``foreground`` bool H×W or a PNG path. Failures raise :class:`RiceError` with the HTTP
 status / gRPC code, the field and the retry hint.
 """
 
@@ -65,6 +69,20 @@ class RefineOutput:
     error: Optional[RiceError] = None  # RefineStream only: this frame failed
 
 
+@dataclass
+class ScoreOutput:
+    """The answer of ``/v1/score`` / ``Score``."""
+
+    request_id: str
+    score: float  # SGS-Net's estimate of 0.8·F + 0.2·F@.75, in [0, 1]
+    objects: list[dict[str, Any]] = field(default_factory=list)  # id, area, bbox, keep (None: not scored)
+    missed: list[dict[str, Any]] = field(default_factory=list)  # id, area, bbox, keep
+    missed_labels: Optional[np.ndarray] = None  # uint16 H×W, missed region i painted i
+    notes: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    model_version: str = ""
+
+
 # --------------------------------------------------------------------------- inputs
 def _load(value: ImageInput, name: str) -> Union[bytes, np.ndarray]:
     """Encoded bytes (PNG/JPEG, untouched) or an array (from an array or a .npy file)."""
@@ -84,7 +102,7 @@ def _encode_array(name: str, a: np.ndarray, depth_scale: float) -> Union[bytes, 
     """Arrays that PNG carries exactly become PNG bytes; float arrays stay arrays (sent raw)."""
     if name == "rgb":
         return rio.encode_rgb(a)
-    if name in ("initial", "foreground"):
+    if name in ("initial", "labels", "foreground"):
         if a.dtype == bool:
             a = a.astype(np.uint8)
         return rio.encode_png(np.ascontiguousarray(a, dtype=np.uint16 if a.max(initial=0) > 255 else np.uint8))
@@ -132,6 +150,9 @@ def build_options(*, intrinsics: Any = None, depth_scale: Optional[float] = None
         p.pop("cache", None)
         if p.get("deadline_ms") is None:
             p.pop("deadline_ms", None)
+        defaults = RefineParams().to_dict()  # engine-only fields the API does not carry: fine at their defaults
+        for k in [k for k in p if k not in _TREE + _BUDGET + ("seed",) and p[k] == defaults.get(k)]:
+            p.pop(k)
     tree = {k: p.pop(k) for k in _TREE if k in p}
     budget = {k: p.pop(k) for k in _BUDGET if k in p}
     if "seed" in p:
@@ -166,17 +187,7 @@ def build_request(images: dict[str, Union[bytes, np.ndarray]], options: dict[str
     from ._proto.rice.v1 import refiner_pb2 as pb
 
     req = pb.RefineRequest()
-    for name, v in images.items():
-        img = getattr(req, name)
-        if isinstance(v, np.ndarray):
-            dt = {np.dtype(np.uint8): pb.Image.UINT8, np.dtype(np.uint16): pb.Image.UINT16,
-                  np.dtype(np.float32): pb.Image.FLOAT32}[v.dtype]
-            img.CopyFrom(pb.Image(encoding=pb.Image.RAW, data=np.ascontiguousarray(v).astype(v.dtype.newbyteorder("<"))
-                                  .tobytes(), dtype=dt, shape=list(v.shape)))
-        else:
-            enc = pb.Image.JPEG if v[:3] == b"\xff\xd8\xff" else pb.Image.PNG if v[:4] == b"\x89PNG" else \
-                pb.Image.ENCODING_UNSPECIFIED
-            img.CopyFrom(pb.Image(encoding=enc, data=v))
+    _fill_images(req, images)
     if options.get("request_id"):
         req.request_id = options["request_id"]
     if "intrinsics" in options:
@@ -199,6 +210,22 @@ def build_request(images: dict[str, Union[bytes, np.ndarray]], options: dict[str
     return req
 
 
+def _fill_images(req, images: dict[str, Union[bytes, np.ndarray]]) -> None:
+    from ._proto.rice.v1 import refiner_pb2 as pb
+
+    for name, v in images.items():
+        img = getattr(req, name)
+        if isinstance(v, np.ndarray):
+            dt = {np.dtype(np.uint8): pb.Image.UINT8, np.dtype(np.uint16): pb.Image.UINT16,
+                  np.dtype(np.float32): pb.Image.FLOAT32}[v.dtype]
+            img.CopyFrom(pb.Image(encoding=pb.Image.RAW, data=np.ascontiguousarray(v).astype(v.dtype.newbyteorder("<"))
+                                  .tobytes(), dtype=dt, shape=list(v.shape)))
+        else:
+            enc = pb.Image.JPEG if v[:3] == b"\xff\xd8\xff" else pb.Image.PNG if v[:4] == b"\x89PNG" else \
+                pb.Image.ENCODING_UNSPECIFIED
+            img.CopyFrom(pb.Image(encoding=enc, data=v))
+
+
 def _pb_image(img) -> Optional[np.ndarray]:
     from ._proto.rice.v1 import refiner_pb2 as pb
 
@@ -208,6 +235,45 @@ def _pb_image(img) -> Optional[np.ndarray]:
         dt = {pb.Image.UINT8: "<u1", pb.Image.UINT16: "<u2", pb.Image.FLOAT32: "<f4"}[img.dtype]
         return np.frombuffer(img.data, dtype=dt).reshape(tuple(img.shape)).astype(np.dtype(dt).newbyteorder("="))
     return rio.decode_labels(img.data, "output")
+
+
+def build_score_request(images: dict[str, Union[bytes, np.ndarray]], options: dict[str, Any]):
+    """A ``rice.v1.ScoreRequest`` from prepared images and a score options dict."""
+    from ._proto.rice.v1 import refiner_pb2 as pb
+
+    req = pb.ScoreRequest()
+    _fill_images(req, images)
+    if options.get("request_id"):
+        req.request_id = options["request_id"]
+    if "intrinsics" in options:
+        req.intrinsics.CopyFrom(pb.Intrinsics(**options["intrinsics"]))
+    for k in ("depth_scale", "min_size", "deadline_ms"):
+        if k in options:
+            setattr(req, k, options[k])
+    return req
+
+
+def build_score_options(*, intrinsics: Any = None, depth_scale: Optional[float] = None,
+                        min_size: Optional[int] = None, deadline_ms: Optional[float] = None,
+                        request_id: Optional[str] = None) -> dict[str, Any]:
+    """The JSON ``params`` object of a score request."""
+    d = build_options(intrinsics=intrinsics, depth_scale=depth_scale, request_id=request_id)
+    if min_size is not None:
+        d["min_size"] = int(min_size)
+    if deadline_ms is not None:
+        d["deadline_ms"] = float(deadline_ms)
+    return d
+
+
+def score_from_message(msg) -> ScoreOutput:
+    missed = _pb_image(msg.missed_labels)
+    return ScoreOutput(
+        request_id=msg.request_id, score=msg.score,
+        objects=[{"id": o.id, "area": o.area, "bbox": list(o.bbox), "keep": o.keep if o.HasField("keep") else None}
+                 for o in msg.objects],
+        missed=[{"id": m.id, "area": m.area, "bbox": list(m.bbox), "keep": m.keep} for m in msg.missed],
+        missed_labels=missed.astype(np.uint16) if missed is not None else None,
+        notes=list(msg.notes), timings=dict(msg.timings), model_version=msg.model_version)
 
 
 def output_from_message(msg) -> RefineOutput:
@@ -235,7 +301,7 @@ def output_from_message(msg) -> RefineOutput:
 
 # --------------------------------------------------------------------------- REST
 class RestClient:
-    """``POST /v1/refine`` over HTTP (httpx)."""
+    """``POST /v1/refine`` and ``POST /v1/score`` over HTTP (httpx)."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8080", *, api_key: Optional[str] = None,
                  timeout_s: float = 120.0, verify: Any = True):
@@ -268,20 +334,48 @@ class RestClient:
         opts = build_options(request_id=request_id, **options)
         accept_h = {"json": "application/json", "protobuf": "application/x-protobuf", "png": "image/png"}[accept]
         headers = {"Accept": accept_h}
-        if body == "protobuf":
-            content = build_request(images, opts).SerializeToString()
-            r = self.http.post("/v1/refine", content=content,
-                               headers={**headers, "Content-Type": "application/x-protobuf"})
-        else:
-            files = []
-            for name, v in images.items():
-                if isinstance(v, np.ndarray):
-                    files.append((name, (f"{name}.npy", _npy_bytes(v), "application/octet-stream")))
-                else:
-                    files.append((name, (f"{name}.png", v, "image/png")))
-            files.append(("params", ("params.json", json.dumps(opts).encode(), "application/json")))
-            r = self.http.post("/v1/refine", files=files, headers=headers)
+        r = self._post("/v1/refine", images, opts, lambda: build_request(images, opts), body, headers)
         return self._parse(r, accept)
+
+    def score(self, rgb: ImageInput, labels: ImageInput, depth: Optional[ImageInput] = None,
+              xyz: Optional[ImageInput] = None, foreground: Optional[ImageInput] = None, *,
+              intrinsics: Any = None, depth_scale: Optional[float] = None, min_size: Optional[int] = None,
+              deadline_ms: Optional[float] = None, body: str = "multipart", accept: str = "json",
+              request_id: Optional[str] = None) -> ScoreOutput:
+        """SGS-Net's quality estimate of ``labels`` (``POST /v1/score``). ``body``: multipart | protobuf;
+        ``accept``: json | protobuf."""
+        images = prepare_images(depth_scale or rio.DEFAULT_DEPTH_SCALE, rgb=rgb, depth=depth, xyz=xyz,
+                                labels=labels, foreground=foreground)
+        opts = build_score_options(intrinsics=intrinsics, depth_scale=depth_scale, min_size=min_size,
+                                   deadline_ms=deadline_ms, request_id=request_id)
+        accept_h = {"json": "application/json", "protobuf": "application/x-protobuf"}[accept]
+        r = self._post("/v1/score", images, opts, lambda: build_score_request(images, opts), body,
+                       {"Accept": accept_h})
+        if r.status_code != 200:
+            self._raise(r)
+        if accept == "protobuf":
+            from ._proto.rice.v1 import refiner_pb2 as pb
+
+            return score_from_message(pb.ScoreResponse.FromString(r.content))
+        d = r.json()
+        missed = rio.decode_labels(base64.b64decode(d["missed_labels"]["data"]), "missed_labels")
+        return ScoreOutput(request_id=d["request_id"], score=d["score"], objects=d["objects"], missed=d["missed"],
+                           missed_labels=missed.astype(np.uint16), notes=d["notes"], timings=d["timings"],
+                           model_version=d["model_version"])
+
+    def _post(self, path: str, images: dict[str, Union[bytes, np.ndarray]], opts: dict[str, Any],
+              message, body: str, headers: dict[str, str]):
+        if body == "protobuf":
+            return self.http.post(path, content=message().SerializeToString(),
+                                  headers={**headers, "Content-Type": "application/x-protobuf"})
+        files = []
+        for name, v in images.items():
+            if isinstance(v, np.ndarray):
+                files.append((name, (f"{name}.npy", _npy_bytes(v), "application/octet-stream")))
+            else:
+                files.append((name, (f"{name}.png", v, "image/png")))
+        files.append(("params", ("params.json", json.dumps(opts).encode(), "application/json")))
+        return self.http.post(path, files=files, headers=headers)
 
     @staticmethod
     def _raise(r) -> None:
@@ -338,7 +432,7 @@ class RestClient:
 
 # --------------------------------------------------------------------------- gRPC
 class GrpcClient:
-    """``rice.v1.Refiner`` over gRPC (sync stubs)."""
+    """``rice.v1.Refiner`` over gRPC (sync stubs): Refine, RefineStream, Score."""
 
     def __init__(self, target: str = "127.0.0.1:50051", *, api_key: Optional[str] = None,
                  root_certificates: Optional[bytes] = None, tls: bool = False, max_message_bytes: int = 256 << 20):
@@ -382,6 +476,22 @@ class GrpcClient:
         req = self.request(rgb, initial, depth, xyz, foreground, request_id=request_id, **options)
         try:
             return output_from_message(self.stub.Refine(req, timeout=timeout_s, metadata=self.metadata))
+        except grpc.RpcError as e:
+            raise _grpc_error(e) from None
+
+    def score(self, rgb: ImageInput, labels: ImageInput, depth: Optional[ImageInput] = None,
+              xyz: Optional[ImageInput] = None, foreground: Optional[ImageInput] = None, *,
+              intrinsics: Any = None, depth_scale: Optional[float] = None, min_size: Optional[int] = None,
+              timeout_s: Optional[float] = None, request_id: Optional[str] = None) -> ScoreOutput:
+        """SGS-Net's quality estimate of ``labels`` (``rice.v1.Refiner/Score``); ``timeout_s`` is the gRPC deadline."""
+        import grpc
+
+        images = prepare_images(depth_scale or rio.DEFAULT_DEPTH_SCALE, rgb=rgb, depth=depth, xyz=xyz,
+                                labels=labels, foreground=foreground)
+        req = build_score_request(images, build_score_options(intrinsics=intrinsics, depth_scale=depth_scale,
+                                                              min_size=min_size, request_id=request_id))
+        try:
+            return score_from_message(self.stub.Score(req, timeout=timeout_s, metadata=self.metadata))
         except grpc.RpcError as e:
             raise _grpc_error(e) from None
 

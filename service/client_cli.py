@@ -1,4 +1,5 @@
-"""``rice client`` (send one frame to a running service) and ``rice demo`` (the README's quick start)."""
+"""``rice client`` (send one frame to a running service: refine it, or ``--score`` its labels) and
+``rice demo`` (the README's quick start)."""
 
 from __future__ import annotations
 
@@ -104,23 +105,27 @@ def run_client(a: argparse.Namespace) -> int:
 
     kw: dict[str, Any] = {"seed": a.seed, "deadline_ms": a.deadline_ms, "params": _params_from_args(a)}
     rgb_arr = initial_arr = None
+    given = a.labels or a.initial  # the labels to send, if named on the command line
     if a.frame:
         frame, _, initial = read_frame(a.frame)
-        if initial is None and a.initial is None:
-            print(f"rice client: {a.frame} has no initial.png; pass --initial", file=sys.stderr)
+        if initial is None and given is None:
+            print(f"rice client: {a.frame} has no initial.png; pass --initial (or --labels)", file=sys.stderr)
             return 2
-        images = {"rgb": frame.rgb, "depth": frame.depth, "initial": a.initial or initial}
+        images = {"rgb": frame.rgb, "depth": frame.depth, "initial": given or initial}
         kw["intrinsics"] = frame.intrinsics
-        rgb_arr, initial_arr = frame.rgb, initial
+        rgb_arr, initial_arr = frame.rgb, (rio.read_labels(given) if given else initial)
     else:
-        if not (a.rgb and a.initial and (a.depth or a.xyz)):
-            print("rice client: pass --frame DIR, or --rgb, --initial and --depth (or --xyz)", file=sys.stderr)
+        if not (a.rgb and given and (a.depth or a.xyz)):
+            print("rice client: pass --frame DIR, or --rgb, --initial (or --labels) and --depth (or --xyz)",
+                  file=sys.stderr)
             return 2
-        images = {"rgb": a.rgb, "initial": a.initial, "depth": a.depth, "xyz": a.xyz, "foreground": a.foreground}
+        images = {"rgb": a.rgb, "initial": given, "depth": a.depth, "xyz": a.xyz, "foreground": a.foreground}
         kw["intrinsics"] = _intrinsics(a.intrinsics)
         kw["depth_scale"] = a.depth_scale
         rgb_arr = rio.read_rgb(a.rgb)
-        initial_arr = rio.read_labels(a.initial)
+        initial_arr = rio.read_labels(given)
+    if a.score:
+        return _run_score(a, images, kw)
     client = _client(a)
     try:
         if isinstance(client, GrpcClient):
@@ -136,6 +141,39 @@ def run_client(a: argparse.Namespace) -> int:
         print(p)
     print(json.dumps({"num_objects": out.num_objects, "score": out.score, "partial": out.partial,
                       "notes": out.notes, "timings": out.timings}))
+    return 0
+
+
+def _run_score(a: argparse.Namespace, images: dict[str, Any], kw: dict[str, Any]) -> int:
+    """``rice client --score``: the labels' quality estimate; writes score.json and missed_labels.png."""
+    from .client import GrpcClient, RiceError
+
+    images = dict(images)
+    images["labels"] = images.pop("initial")
+    opts = {"intrinsics": kw.get("intrinsics"), "depth_scale": kw.get("depth_scale"),
+            "min_size": kw["params"].get("min_size")}
+    client = _client(a)
+    try:
+        if isinstance(client, GrpcClient):
+            out = client.score(**images, timeout_s=a.timeout_s, **opts)
+        else:
+            out = client.score(**images, body=a.body, deadline_ms=a.deadline_ms, **opts)
+    except RiceError as e:
+        print(f"rice client: refused: {e!r}", file=sys.stderr)
+        return 1
+    finally:
+        client.close()
+    out_dir = Path(a.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = {k: getattr(out, k) for k in ("request_id", "score", "objects", "missed", "notes", "timings",
+                                            "model_version")}
+    (out_dir / "score.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    print(out_dir / "score.json")
+    if out.missed_labels is not None:
+        rio.write_labels(out_dir / "missed_labels.png", out.missed_labels)
+        print(out_dir / "missed_labels.png")
+    print(json.dumps({"score": out.score, "num_objects": len(out.objects), "missed": len(out.missed),
+                      "notes": out.notes}))
     return 0
 
 
@@ -195,7 +233,8 @@ def run_demo(a: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("client", help="send one frame to a running service and write the outputs")
+    p = subparsers.add_parser("client", help="send one frame to a running service and write the outputs "
+                                             "(--score: the quality estimate of its labels instead)")
     g = p.add_argument_group("where")
     g.add_argument("--url", default=DEFAULT_URL, help="REST base URL")
     g.add_argument("--grpc", default=None, metavar="HOST:PORT", help="use gRPC at this target instead of REST")
@@ -208,6 +247,7 @@ def register(subparsers) -> None:
     f.add_argument("--depth", help="uint16 PNG (× --depth-scale metres) or float32 .npy metres")
     f.add_argument("--xyz", help="float32 .npy H×W×3")
     f.add_argument("--initial", help="initial segmentation PNG")
+    f.add_argument("--labels", help="the segmentation to send (overrides --initial and the frame's initial.png)")
     f.add_argument("--foreground")
     f.add_argument("--intrinsics", help="fx,fy,cx,cy or a JSON file")
     f.add_argument("--depth-scale", type=float, default=None, help="metres per depth PNG unit (default 0.001)")
@@ -218,6 +258,9 @@ def register(subparsers) -> None:
                       ("max-nodes", int), ("max-edges", int), ("min-size", int)):
         t.add_argument(f"--{name}", type=typ, default=None)
     t.add_argument("--ops", default=None, help="comma-separated subset of split,merge,delete,add")
+    p.add_argument("--score", action="store_true",
+                   help="POST /v1/score (gRPC Score): SGS-Net's quality estimate of the labels, keep probability "
+                        "per mask and uncovered foreground regions; writes score.json and missed_labels.png")
     p.add_argument("--out", default="rice_out", help="output folder")
     p.set_defaults(func=run_client)
 

@@ -24,7 +24,8 @@ import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
 from rice_engine import io as rio
-from rice_engine.types import Frame, InputError, Intrinsics, RefineParams, RefineResult, validate_labels
+from rice_engine.types import (Frame, InputError, Intrinsics, RefineParams, RefineResult, ScoreResult,
+                               validate_labels)
 
 from .config import Settings
 from .errors import InvalidRequest
@@ -35,6 +36,7 @@ NPY_MAGIC = b"\x93NUMPY"
 OUTPUT_NAMES = ("labels", "uncertainty", "contour_mean")
 DEFAULT_OUTPUTS = ("labels", "uncertainty")
 IMAGE_FIELDS = ("rgb", "depth", "xyz", "initial", "foreground")
+SCORE_IMAGE_FIELDS = ("rgb", "depth", "xyz", "labels", "foreground")
 _RID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 _DTYPES = {"uint8": np.uint8, "uint16": np.uint16, "float32": np.float32}
 
@@ -118,17 +120,33 @@ PARAMS_EXAMPLE = {
     "outputs": ["labels", "uncertainty"],
 }
 
+class ScoreOptionsIn(_Strict):
+    """The JSON ``params`` part of a ``/v1/score`` request (the same fields as ``rice.v1.ScoreRequest``)."""
+
+    request_id: Optional[str] = Field(None, description="echoed back; 1-128 of A-Z a-z 0-9 . _ : -")
+    intrinsics: Optional[IntrinsicsIn] = Field(None, description="required with a depth image")
+    depth_scale: Optional[Num] = Field(None, gt=0, description="metres per depth PNG unit (default 0.001)")
+    min_size: Optional[Int] = Field(None, ge=1, description="pixels; smaller masks are not scored (default 250)")
+    deadline_ms: Optional[Num] = Field(None, gt=0, description="wall-clock budget (default: the server's)")
+
+
+SCORE_PARAMS_EXAMPLE = {
+    "intrinsics": {"fx": 1066.778, "fy": 1067.487, "cx": 312.9869, "cy": 241.3109},
+    "depth_scale": 0.0001,
+}
+
 _PARAM_PATH = {"iterations": "tree.iterations", "branch": "tree.branch", "perturbations": "tree.perturbations",
                "threshold": "tree.threshold", "ops": "tree.ops", "min_size": "tree.min_size",
                "use_sgs": "tree.use_sgs", "max_nodes": "budget.max_nodes", "max_edges": "budget.max_edges",
                "deadline_ms": "budget.deadline_ms", "seed": "seed"}
 
 
-def parse_options(d: Any, prefix: str = "params.") -> OptionsIn:
+def parse_options(d: Any, prefix: str = "params.", model: type[_Strict] = OptionsIn) -> Any:
+    """``d`` validated as ``model`` (OptionsIn for refine, ScoreOptionsIn for score)."""
     if not isinstance(d, dict):
         raise InvalidRequest(prefix.rstrip(".") or "params", f"expected a JSON object, got {type(d).__name__}")
     try:
-        return OptionsIn.model_validate(d)
+        return model.model_validate(d)
     except ValidationError as e:
         err = e.errors()[0]
         loc = ".".join(str(x) for x in err["loc"])
@@ -234,6 +252,21 @@ class DecodedRequest:
         return {"frame": self.frame, "initial": self.initial, "foreground": self.foreground, "params": self.params}
 
 
+@dataclass
+class DecodedScoreRequest:
+    request_id: str
+    frame: Frame
+    labels: np.ndarray  # uint16 H×W
+    foreground: Optional[np.ndarray]  # bool H×W
+    min_size: Optional[int]
+    deadline_ms: Optional[float]
+    notes: list[str] = field(default_factory=list)
+
+    def payload(self) -> dict[str, Any]:
+        return {"kind": "score", "frame": self.frame, "labels": self.labels, "foreground": self.foreground,
+                "min_size": self.min_size}
+
+
 def new_request_id(given: Optional[str] = None, name: str = "request_id") -> str:
     if not given:
         return uuid.uuid4().hex
@@ -254,10 +287,39 @@ def decode_request(blobs: dict[str, Blob], options: OptionsIn, settings: Setting
         raise InvalidRequest(field, e.message) from None
 
 
+def decode_score_request(blobs: dict[str, Blob], options: ScoreOptionsIn, settings: Settings, *,
+                         prefix: str = "params.", request_id: Optional[str] = None) -> DecodedScoreRequest:
+    """Validate and decode a score request (``labels`` instead of ``initial``); raises :class:`InvalidRequest`."""
+    try:
+        rid = new_request_id(request_id or options.request_id,
+                             "request_id" if request_id else prefix + "request_id")
+        frame, labels, fg = _decode_frame(blobs, options, settings, "labels")
+        if options.min_size is not None:
+            RefineParams(min_size=options.min_size)  # the engine's own range check
+        return DecodedScoreRequest(request_id=rid, frame=frame, labels=labels, foreground=fg,
+                                   min_size=options.min_size, deadline_ms=options.deadline_ms)
+    except InputError as e:
+        field = e.field
+        if field.startswith("params."):
+            field = prefix + field[len("params."):]
+        raise InvalidRequest(field, e.message) from None
+
+
 def _decode(blobs: dict[str, Blob], opt: OptionsIn, s: Settings, prefix: str, request_id: Optional[str]
             ) -> DecodedRequest:
     rid = new_request_id(request_id or opt.request_id, "request_id" if request_id else prefix + "request_id")
-    for name in ("rgb", "initial"):
+    frame, initial, fg = _decode_frame(blobs, opt, s, "initial")
+    params, notes = _params(opt, s)
+    outputs = tuple(dict.fromkeys(opt.outputs)) if opt.outputs else DEFAULT_OUTPUTS
+    return DecodedRequest(request_id=rid, frame=frame, initial=initial, foreground=fg, params=params,
+                          outputs=outputs, float_encoding=opt.float_encoding, notes=notes)
+
+
+def _decode_frame(blobs: dict[str, Blob], opt: Any, s: Settings, labels_name: str
+                  ) -> tuple[Frame, np.ndarray, Optional[np.ndarray]]:
+    """(frame, labels uint16 H×W, foreground bool H×W or None) from the image blobs; ``labels_name``
+    is the labels part (``initial`` for refine, ``labels`` for score)."""
+    for name in ("rgb", labels_name):
         if name not in blobs or not len(blobs[name].data):
             raise InvalidRequest(name, "required")
     if "depth" not in blobs and "xyz" not in blobs:
@@ -266,7 +328,7 @@ def _decode(blobs: dict[str, Blob], opt: OptionsIn, s: Settings, prefix: str, re
     dims = _dims(blobs["rgb"], "rgb")
     if dims is not None:
         _check_pixels("rgb", dims, s.max_image_pixels)
-    for name in ("depth", "xyz", "initial", "foreground"):
+    for name in ("depth", "xyz", labels_name, "foreground"):
         if name in blobs:
             d = _dims(blobs[name], name)
             if d is not None:
@@ -280,18 +342,15 @@ def _decode(blobs: dict[str, Blob], opt: OptionsIn, s: Settings, prefix: str, re
     xyz = _decode_xyz(blobs["xyz"], s.max_image_pixels) if "xyz" in blobs else None
     intr = Intrinsics(**opt.intrinsics.model_dump()) if opt.intrinsics is not None else None
     frame = Frame(rgb=rgb, depth=depth, xyz=xyz, intrinsics=intr)
-    initial = _decode_labels(blobs["initial"], "initial", hw, s.max_image_pixels)
-    n_obj = int(np.count_nonzero(np.bincount(initial.ravel())[1:]))
+    labels = _decode_labels(blobs[labels_name], labels_name, hw, s.max_image_pixels)
+    n_obj = int(np.count_nonzero(np.bincount(labels.ravel())[1:]))
     if n_obj > s.max_objects:
-        raise InvalidRequest("initial", f"{n_obj} objects exceed the server limit max_objects={s.max_objects}",
+        raise InvalidRequest(labels_name, f"{n_obj} objects exceed the server limit max_objects={s.max_objects}",
                              http_status=422)
     fg = None
     if "foreground" in blobs:
         fg = _decode_labels(blobs["foreground"], "foreground", hw, s.max_image_pixels) > 0
-    params, notes = _params(opt, s)
-    outputs = tuple(dict.fromkeys(opt.outputs)) if opt.outputs else DEFAULT_OUTPUTS
-    return DecodedRequest(request_id=rid, frame=frame, initial=initial, foreground=fg, params=params,
-                          outputs=outputs, float_encoding=opt.float_encoding, notes=notes)
+    return frame, labels, fg
 
 
 def _check_pixels(name: str, hw: tuple[int, int], limit: int) -> None:
@@ -431,6 +490,25 @@ def summary(result: RefineResult, req: DecodedRequest, extra_timings: dict[str, 
     s["request_id"] = req.request_id
     s["height"], s["width"] = int(result.labels.shape[0]), int(result.labels.shape[1])
     return s
+
+
+def score_summary(result: ScoreResult, req: DecodedScoreRequest, extra_timings: dict[str, float]) -> dict[str, Any]:
+    """The non-array part of a score response, JSON-ready."""
+    s = _plain(result.summary())
+    engine = {k: float(v) for k, v in result.timings.items()}
+    s["timings"] = {**engine, "engine": engine.get("total", 0.0), **extra_timings}
+    s["notes"] = list(req.notes) + list(result.notes)
+    s["request_id"] = req.request_id
+    s["height"], s["width"] = req.frame.height, req.frame.width
+    return s
+
+
+def encode_missed(result: ScoreResult, req: DecodedScoreRequest) -> Encoded:
+    """``missed_labels`` as a uint16 PNG (all 0 when the engine found none). CPU-bound."""
+    missed = result.missed_labels
+    if missed is None:
+        missed = np.zeros((req.frame.height, req.frame.width), np.uint16)
+    return Encoded(rio.encode_labels(missed), "png")
 
 
 def decode_output(d: dict[str, Any]) -> np.ndarray:

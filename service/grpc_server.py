@@ -1,6 +1,6 @@
 """gRPC API (grpc.aio) on the API's event loop, in front of the same pool.
 
-``rice.v1.Refiner/Refine`` and ``/RefineStream``, plus ``grpc.health.v1``
+``rice.v1.Refiner/Refine``, ``/RefineStream`` and ``/Score``, plus ``grpc.health.v1``
 (SERVING only while the pool is ready; NOT_SERVING while loading, degraded
 or draining) and server reflection. Status codes mean what they say (see
 ``service.errors``); errors carry trailing metadata ``retry-after-ms``,
@@ -31,13 +31,14 @@ from .errors import InvalidRequest, ServiceError
 from .logs import request_id_var
 from .metrics import ServiceMetrics
 from .pool import WorkerPool
-from .proto_codec import error_message, request_parts, response_message
+from .proto_codec import error_message, request_parts, response_message, score_request_parts, score_response_message
 
 log = logging.getLogger("rice.grpc")
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Refiner"].full_name  # rice.v1.Refiner
 REFINE = f"/{SERVICE_NAME}/Refine"
 REFINE_STREAM = f"/{SERVICE_NAME}/RefineStream"
+SCORE = f"/{SERVICE_NAME}/Score"
 
 
 def _trailers(err: ServiceError) -> tuple[tuple[str, str], ...]:
@@ -57,8 +58,9 @@ class Undecodable:
 
     request_id = ""
 
-    def __init__(self, error: str):
+    def __init__(self, error: str, message: str = "rice.v1.RefineRequest"):
         self.error = error
+        self.message = message
 
 
 def parse_request(data: bytes):
@@ -69,11 +71,22 @@ def parse_request(data: bytes):
         return Undecodable(str(e) or type(e).__name__)
 
 
+def parse_score_request(data: bytes):
+    """``ScoreRequest.FromString`` that never raises (see :class:`Undecodable`)."""
+    try:
+        return pb.ScoreRequest.FromString(data)
+    except (DecodeError, ValueError, RuntimeError) as e:
+        return Undecodable(str(e) or type(e).__name__, "rice.v1.ScoreRequest")
+
+
 def add_servicer(servicer: "RefinerServicer", server: grpc.aio.Server) -> None:
     """Like the generated ``add_RefinerServicer_to_server``, with :func:`parse_request` as deserializer."""
     kw = {"request_deserializer": parse_request, "response_serializer": pb.RefineResponse.SerializeToString}
     handlers = {"Refine": grpc.unary_unary_rpc_method_handler(servicer.Refine, **kw),
-                "RefineStream": grpc.stream_stream_rpc_method_handler(servicer.RefineStream, **kw)}
+                "RefineStream": grpc.stream_stream_rpc_method_handler(servicer.RefineStream, **kw),
+                "Score": grpc.unary_unary_rpc_method_handler(
+                    servicer.Score, request_deserializer=parse_score_request,
+                    response_serializer=pb.ScoreResponse.SerializeToString)}
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
     server.add_registered_method_handlers(SERVICE_NAME, handlers)
 
@@ -87,19 +100,33 @@ class RefinerServicer(pb_grpc.RefinerServicer):
     async def _refine(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext,
                       t0: float) -> pb.RefineResponse:
         """One frame → response; raises ServiceError."""
+        rid = self._check(request)
+        blobs, options = request_parts(request)
+        req = await self.core.decode(blobs, options, prefix="", request_id=rid)
+        result, timings = await self.core.run(req, context.time_remaining())
+        timings["total"] = time.perf_counter() - t0
+        return await asyncio.to_thread(response_message, result, req, timings)
+
+    def _check(self, request) -> str:
+        """Refuse an undecodable or oversized message; the request id (set as the log context's)."""
         if isinstance(request, Undecodable):
-            raise InvalidRequest("body", f"not a valid rice.v1.RefineRequest protobuf message ({request.error})")
+            raise InvalidRequest("body", f"not a valid {request.message} protobuf message ({request.error})")
         size = request.ByteSize()
         if size > self.settings.max_payload_bytes:
             raise InvalidRequest("payload", f"message of {size} bytes over the server limit max_payload_bytes="
                                             f"{self.settings.max_payload_bytes}", http_status=413)
         rid = new_request_id(request.request_id or None)
         request_id_var.set(rid)
-        blobs, options = request_parts(request)
-        req = await self.core.decode(blobs, options, prefix="", request_id=rid)
-        result, timings = await self.core.run(req, context.time_remaining())
+        return rid
+
+    async def _score(self, request: pb.ScoreRequest, context: grpc.aio.ServicerContext,
+                     t0: float) -> pb.ScoreResponse:
+        rid = self._check(request)
+        blobs, options = score_request_parts(request)
+        req = await self.core.decode_score(blobs, options, prefix="", request_id=rid)
+        result, timings = await self.core.run_score(req, context.time_remaining())
         timings["total"] = time.perf_counter() - t0
-        return await asyncio.to_thread(response_message, result, req, timings)
+        return await asyncio.to_thread(score_response_message, result, req, timings)
 
     def _observe(self, route: str, status: str, t0: float, rid: Optional[str]) -> None:
         dt = time.perf_counter() - t0
@@ -109,12 +136,19 @@ class RefinerServicer(pb_grpc.RefinerServicer):
                                         "request_id": rid})
 
     async def Refine(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext) -> pb.RefineResponse:
+        return await self._unary(REFINE, self._refine, request, context)
+
+    async def Score(self, request: pb.ScoreRequest, context: grpc.aio.ServicerContext) -> pb.ScoreResponse:
+        """SGS-Net's quality estimate of ``request.labels`` (see ``Refiner.assess``)."""
+        return await self._unary(SCORE, self._score, request, context)
+
+    async def _unary(self, route: str, handle, request, context: grpc.aio.ServicerContext):
         t0 = time.perf_counter()
         token = request_id_var.set(request.request_id or None)
         err: Optional[ServiceError] = None
         status = "CANCELLED"
         try:
-            resp = await self._refine(request, context, t0)
+            resp = await handle(request, context, t0)
             status = "OK"
             return resp
         except ServiceError as e:
@@ -125,7 +159,7 @@ class RefinerServicer(pb_grpc.RefinerServicer):
             log.exception("unhandled error")
             err, status = ServiceError("internal error; see the server log for the request id"), "INTERNAL"
         finally:
-            self._observe(REFINE, status, t0, request_id_var.get())
+            self._observe(route, status, t0, request_id_var.get())
             request_id_var.reset(token)
         context.set_trailing_metadata(_trailers(err))
         await context.abort(err.grpc_code, err.message)

@@ -74,7 +74,7 @@ class ServiceMetrics:
                                  ["api", "route"], buckets=LATENCY_BUCKETS, registry=r)
         self.queue_wait = Histogram("rice_queue_wait_seconds", "time accepted requests waited for a worker",
                                     buckets=LATENCY_BUCKETS, registry=r)
-        self.inference = Histogram("rice_inference_seconds", "time a worker spent refining one request",
+        self.inference = Histogram("rice_inference_seconds", "time a worker spent on one request (refine or score)",
                                    buckets=LATENCY_BUCKETS, registry=r)
         self.worker_restarts = Counter("rice_worker_restarts_total", "worker processes started to replace one",
                                        ["reason"], registry=r)

@@ -45,9 +45,9 @@ import signal
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Union
 
-from rice_engine.types import RefineResult
+from rice_engine.types import RefineResult, ScoreResult
 
 from .config import Settings
 from .errors import (DeadlineExceeded, Draining, EngineFailed, EngineOutOfMemory, InvalidRequest, NoHealthyWorker,
@@ -65,7 +65,7 @@ BACKOFF_RESET_S = 60.0  # a worker healthy this long resets its slot's back-off
 
 @dataclass
 class PoolResult:
-    result: RefineResult
+    result: Union[RefineResult, ScoreResult]  # by the job's kind: refine or score
     queue_wait_s: float
     run_s: float
     slot: int
@@ -293,6 +293,16 @@ class WorkerPool:
 
         Raises a :class:`ServiceError` subclass; cancelling the awaiting task cancels the request.
         """
+        return await self._submit(payload, timeout_s, request_id)
+
+    async def score(self, payload: dict[str, Any], *, timeout_s: float, request_id: str = "") -> PoolResult:
+        """Score one segmentation (``payload``: kind="score", frame, labels, foreground, min_size): the
+        worker calls ``engine.assess``. Same queue, admission control, deadline and retries as refine."""
+        if payload.get("kind") != "score":
+            raise ValueError("a score payload needs kind='score'")
+        return await self._submit(payload, timeout_s, request_id)
+
+    async def _submit(self, payload: dict[str, Any], timeout_s: float, request_id: str) -> PoolResult:
         self.admit()
         now = self._now()
         job = _Job(id=next(self._ids), request_id=request_id, payload=payload, deadline=now + timeout_s,
@@ -374,13 +384,16 @@ class WorkerPool:
             preferred = [w for w in idle if w.slot not in job.avoid] or idle
             w = min(preferred, key=lambda x: x.last_used)
             margin = min(0.25, max(0.02, 0.05 * remaining))
-            params = dataclasses.replace(job.payload["params"], deadline_ms=max(1.0, (remaining - margin) * 1000.0))
+            payload = {**job.payload, "request_id": job.request_id}
+            if "params" in payload:  # refine: the engine is told the time left (score runs one fixed pass)
+                payload["params"] = dataclasses.replace(payload["params"],
+                                                        deadline_ms=max(1.0, (remaining - margin) * 1000.0))
             job.dispatched = now
             job.attempts += 1
             w.job, w.state, w.last_used = job, "busy", now
             if job.attempts == 1:
                 self.metrics.queue_wait.observe(now - job.enqueued)
-            w.out_q.put(("job", job.id, {**job.payload, "params": params, "request_id": job.request_id}))
+            w.out_q.put(("job", job.id, payload))
 
     def _queued_too_long(self, job: _Job, now: float) -> DeadlineExceeded:
         return DeadlineExceeded(f"deadline of {job.timeout_s * 1000:.0f} ms passed after {(now - job.enqueued) * 1000:.0f}"
@@ -477,10 +490,12 @@ class WorkerPool:
             self._run_ewma = run_s if self._run_ewma == 0 else 0.8 * self._run_ewma + 0.2 * run_s
             self.metrics.inference.observe(run_s)
             if not job.future.done():
-                res: RefineResult = info["result"]
-                self.metrics.observe_result(res)
+                res = info["result"]
+                if isinstance(res, RefineResult):
+                    self.metrics.observe_result(res)
+                partial = bool(getattr(res, "partial", False))
                 self.counters["answered"] += 1
-                self.counters["partial" if res.partial else "ok"] += 1
+                self.counters["partial" if partial else "ok"] += 1
                 job.future.set_result(PoolResult(result=res, queue_wait_s=job.dispatched - job.enqueued,
                                                  run_s=run_s, slot=w.slot, attempts=job.attempts))
         else:
@@ -606,13 +621,14 @@ class WorkerPool:
                 log.exception("pool monitor failed")
 
 
-def deadline_from(settings: Settings, requested_ms: Optional[float], client_remaining_s: Optional[float]
-                  ) -> tuple[float, list[str]]:
-    """Seconds the request may take, and a note if the request asked for more than the server allows."""
+def deadline_from(settings: Settings, requested_ms: Optional[float], client_remaining_s: Optional[float],
+                  name: str = "budget.deadline_ms") -> tuple[float, list[str]]:
+    """Seconds the request may take, and a note if the request asked for more than the server allows
+    (``name``: the request field, for the note)."""
     notes = []
     req = settings.default_deadline_ms if requested_ms is None else requested_ms
     if req > settings.max_deadline_ms:
-        notes.append(f"budget.deadline_ms clamped from {req:g} to the server maximum {settings.max_deadline_ms:g}")
+        notes.append(f"{name} clamped from {req:g} to the server maximum {settings.max_deadline_ms:g}")
         req = settings.max_deadline_ms
     t = req / 1000.0
     if client_remaining_s is not None and math.isfinite(client_remaining_s):

@@ -6,10 +6,11 @@ from typing import Any, Optional
 
 from google.protobuf.message import DecodeError
 
-from rice_engine.types import RefineResult
+from rice_engine.types import RefineResult, ScoreResult
 
 from ._proto.rice.v1 import refiner_pb2 as pb
-from .codecs import Blob, DecodedRequest, Encoded, OptionsIn, encode_outputs, parse_options, summary
+from .codecs import (Blob, DecodedRequest, DecodedScoreRequest, Encoded, OptionsIn, ScoreOptionsIn, encode_missed,
+                     encode_outputs, parse_options, score_summary, summary)
 from .errors import InvalidRequest, ServiceError
 
 _ENC = {pb.Image.PNG: "png", pb.Image.JPEG: "jpeg", pb.Image.RAW: "raw", pb.Image.ENCODING_UNSPECIFIED: None}
@@ -28,16 +29,28 @@ def parse_request_bytes(body: bytes) -> pb.RefineRequest:
     return msg
 
 
-def request_parts(msg: pb.RefineRequest) -> tuple[dict[str, Blob], OptionsIn]:
-    """Split a RefineRequest into image blobs and validated options (field names are proto paths)."""
+def parse_score_request_bytes(body: bytes) -> pb.ScoreRequest:
+    msg = pb.ScoreRequest()
+    try:
+        msg.ParseFromString(body)
+    except (DecodeError, ValueError, RuntimeError) as e:
+        raise InvalidRequest("body", f"not a valid rice.v1.ScoreRequest protobuf message ({e})") from None
+    return msg
+
+
+def _blobs(msg: Any, names: tuple[str, ...]) -> dict[str, Blob]:
     blobs: dict[str, Blob] = {}
-    for name in ("rgb", "depth", "xyz", "initial", "foreground"):
+    for name in names:
         if msg.HasField(name):
             img = getattr(msg, name)
             if img.encoding == pb.Image.RAW and img.dtype not in _DT:
                 raise InvalidRequest(f"{name}.dtype", "RAW data needs dtype UINT8, UINT16 or FLOAT32")
             blobs[name] = Blob(data=img.data, encoding=_ENC.get(img.encoding),
                                dtype=_DT.get(img.dtype), shape=tuple(img.shape) or None)
+    return blobs
+
+
+def _frame_options(msg: Any) -> dict[str, Any]:
     d: dict[str, Any] = {}
     if msg.request_id:
         d["request_id"] = msg.request_id
@@ -46,6 +59,23 @@ def request_parts(msg: pb.RefineRequest) -> tuple[dict[str, Blob], OptionsIn]:
         d["intrinsics"] = {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}
     if msg.HasField("depth_scale"):
         d["depth_scale"] = msg.depth_scale
+    return d
+
+
+def score_request_parts(msg: pb.ScoreRequest) -> tuple[dict[str, Blob], ScoreOptionsIn]:
+    """Split a ScoreRequest into image blobs and validated options (field names are proto paths)."""
+    blobs = _blobs(msg, ("rgb", "depth", "xyz", "labels", "foreground"))
+    d = _frame_options(msg)
+    for f in ("min_size", "deadline_ms"):
+        if msg.HasField(f):
+            d[f] = getattr(msg, f)
+    return blobs, parse_options(d, prefix="", model=ScoreOptionsIn)
+
+
+def request_parts(msg: pb.RefineRequest) -> tuple[dict[str, Blob], OptionsIn]:
+    """Split a RefineRequest into image blobs and validated options (field names are proto paths)."""
+    blobs = _blobs(msg, ("rgb", "depth", "xyz", "initial", "foreground"))
+    d = _frame_options(msg)
     tree = {f: getattr(msg.tree, f) for f in _TREE if msg.tree.HasField(f)}
     if msg.tree.ops:
         tree["ops"] = list(msg.tree.ops)
@@ -87,6 +117,24 @@ def response_message(result: RefineResult, req: DecodedRequest, extra_timings: d
                         confidence=float(o["confidence"]), op=str(o["op"]))
     for k, v in s["stats"].items():
         setattr(msg.stats, k, v)
+    for k, v in s["timings"].items():
+        msg.timings[k] = float(v)
+    return msg
+
+
+def score_response_message(result: ScoreResult, req: DecodedScoreRequest,
+                           extra_timings: dict[str, float]) -> pb.ScoreResponse:
+    """A ScoreResponse. CPU-bound (PNG encoding): run in a thread."""
+    s = score_summary(result, req, extra_timings)
+    msg = pb.ScoreResponse(request_id=s["request_id"], score=float(s["score"]), notes=s["notes"],
+                           model_version=s["model_version"], width=s["width"], height=s["height"])
+    for o in s["objects"]:
+        obj = msg.objects.add(id=int(o["id"]), area=int(o["area"]), bbox=[int(v) for v in o["bbox"]])
+        if o["keep"] is not None:
+            obj.keep = float(o["keep"])
+    for m in s["missed"]:
+        msg.missed.add(id=int(m["id"]), area=int(m["area"]), bbox=[int(v) for v in m["bbox"]], keep=float(m["keep"]))
+    msg.missed_labels.CopyFrom(_image(encode_missed(result, req)))
     for k, v in s["timings"].items():
         msg.timings[k] = float(v)
     return msg

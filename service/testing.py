@@ -2,7 +2,8 @@
 
 ``RICE_ENGINE=service.testing:StubRefiner`` serves it. It honours the engine
 contract (``load(weights=, device=)``, ``.version``, ``.device``,
-``refine(frame, initial_labels, foreground, params) -> RefineResult``), is a
+``refine(frame, initial_labels, foreground, params) -> RefineResult``,
+``assess(frame, labels, foreground, min_size) -> ScoreResult``), is a
 deterministic function of its inputs and seed, and returns a partial result
 when ``params.deadline_ms`` runs out.
 
@@ -30,8 +31,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from rice_engine.types import (Frame, InputError, ObjectInfo, RefineParams, RefineResult, TreeStats,
-                               relabel_sequential)
+from rice_engine.types import (Frame, InputError, MissedRegion, ObjectInfo, RefineParams, RefineResult,
+                               ScoredObject, ScoreResult, TreeStats, relabel_sequential, validate_labels)
 
 FAULT_BASE = 10**12
 FAULTS = {"sleep": 1, "hang": 2, "raise": 3, "oom": 4, "exit": 5, "freeze": 6, "input": 7}
@@ -91,6 +92,44 @@ class StubRefiner:
             raise InputError("initial", "stub engine refuses this label image")
         return self._result(frame, initial_labels, params, partial, time.perf_counter() - t0)
 
+    def assess(self, frame: Frame, labels: np.ndarray, foreground: Optional[np.ndarray] = None,
+               min_size: Optional[int] = None) -> ScoreResult:
+        """``score`` = the share of the foreground (every pixel, without one) that scored masks cover;
+        ``keep`` = area / (area + min_size); missed = connected uncovered foreground ≥ min_size (keep 0.5)."""
+        from scipy import ndimage
+
+        t0 = time.perf_counter()
+        self._work(self.work_ms, RefineParams(), None)
+        min_size = RefineParams(min_size=250 if min_size is None else min_size).min_size
+        labels = validate_labels(labels, (frame.height, frame.width), "labels")
+        if foreground is not None and np.asarray(foreground).shape != labels.shape:
+            raise InputError("foreground", f"expected shape {labels.shape}, got {np.asarray(foreground).shape}")
+        objects, covered = [], np.zeros(labels.shape, bool)
+        for i in np.unique(labels[labels > 0]):
+            m = labels == i
+            ys, xs = np.nonzero(m)
+            area = int(len(ys))
+            keep = area / (area + min_size) if area >= min_size else None
+            if keep is not None:
+                covered |= m
+            objects.append(ScoredObject(int(i), area, (int(xs.min()), int(ys.min()), int(xs.max()) + 1,
+                                                        int(ys.max()) + 1), keep))
+        fg = np.ones(labels.shape, bool) if foreground is None else np.asarray(foreground, bool)
+        score = float((covered & fg).sum() / max(1, fg.sum()))
+        missed, missed_labels = [], np.zeros(labels.shape, np.uint16)
+        if foreground is not None:
+            comp, n = ndimage.label(fg & (labels == 0))
+            for k in range(1, n + 1):
+                m = comp == k
+                if m.sum() >= min_size:
+                    ys, xs = np.nonzero(m)
+                    missed_labels[m] = len(missed) + 1
+                    missed.append(MissedRegion(len(missed) + 1, int(m.sum()), (int(xs.min()), int(ys.min()),
+                                                                               int(xs.max()) + 1, int(ys.max()) + 1),
+                                               0.5))
+        return ScoreResult(score=score, objects=objects, missed=missed, missed_labels=missed_labels,
+                           timings={"total": time.perf_counter() - t0}, model_version=self.version)
+
     @staticmethod
     def _work(ms: float, params: RefineParams, should_stop: Optional[Callable[[], bool]]) -> bool:
         """Sleep ``ms`` in small steps; True if the deadline cut it short."""
@@ -126,7 +165,8 @@ class StubRefiner:
         stats = TreeStats(graphs=1, nodes=n + 1, edges=max(0, n - 1), leaves=1)
         return RefineResult(labels=labels, uncertainty=uncertainty, contour_mean=uncertainty.copy(), objects=objects,
                             score=0.5, stats=stats, timings={"total": elapsed}, partial=partial,
-                            notes=["deadline reached; best graph so far"] if partial else [],
+                            notes=(["deadline reached; best graph so far"] if partial else [])
+                            + ([] if n else ["the initial segmentation was empty (every pixel 0) and nothing was added"]),
                             model_version=self.version)
 
 

@@ -1,7 +1,8 @@
 """The worker process: loads the engine once, then refines one job at a time.
 
 Threads inside a worker:
-- main: load the engine, then take jobs and run ``engine.refine``;
+- main: load the engine, then take jobs and run ``engine.refine`` (or ``engine.assess`` for
+  a job of kind ``score``);
 - reader: receive messages from the API process (jobs, cancels, stop); an
   end-of-file (the API process is gone) ends the worker;
 - heartbeat: every ``heartbeat_interval_s`` report liveness, the job in hand
@@ -159,15 +160,19 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
             kwargs["should_stop"] = lambda jid=job_id: jid in cancelled
         t = time.perf_counter()
         try:
-            res = engine.refine(payload["frame"], payload["initial"], payload.get("foreground"), payload["params"],
-                                **kwargs)
+            if payload.get("kind") == "score":
+                res = engine.assess(payload["frame"], payload["labels"], payload.get("foreground"),
+                                    min_size=payload.get("min_size"))
+            else:
+                res = engine.refine(payload["frame"], payload["initial"], payload.get("foreground"),
+                                    payload["params"], **kwargs)
             reply = ("result", job_id, {"result": res, "run_s": time.perf_counter() - t})
         except BaseException as e:  # noqa: BLE001 - every job gets an answer
             reply = ("error", job_id, _describe_error(e))
             if reply[2]["kind"] == "oom":
                 _free_accelerator_memory()
-            log.warning("refine failed", extra={"job": job_id, "request_id": payload.get("request_id"),
-                                                "error": repr(e)})
+            log.warning(f"{payload.get('kind', 'refine')} failed",
+                        extra={"job": job_id, "request_id": payload.get("request_id"), "error": repr(e)})
         state["job"] = None
         with lock:
             cancelled.discard(job_id)

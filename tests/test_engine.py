@@ -209,7 +209,7 @@ def test_refine_runs_numpy_blas_single_threaded_and_restores_it(refiner, scene, 
         assert seen and seen[0] and all(n == 1 for n in seen[0])
         assert _blas_threads() == before
         with pytest.raises(InputError):  # a failed refinement restores it too
-            refiner.refine(frame, np.zeros_like(gt))
+            refiner.refine(frame, gt[:-1])
         assert _blas_threads() == before
 
 

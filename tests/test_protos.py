@@ -59,6 +59,18 @@ def test_schema_has_the_contract() -> None:
     for name in ("request_id", "labels", "uncertainty", "objects", "score", "stats", "timings", "partial",
                  "model_version", "error"):
         assert name in resp, name
+    score = svc.methods_by_name["Score"]
+    assert not score.client_streaming and not score.server_streaming
+    assert score.input_type.name == "ScoreRequest" and score.output_type.name == "ScoreResponse"
+    sreq = pb.ScoreRequest.DESCRIPTOR.fields_by_name
+    for name in ("request_id", "rgb", "depth", "xyz", "labels", "foreground", "intrinsics", "depth_scale",
+                 "min_size", "deadline_ms"):
+        assert name in sreq, name
+    assert "initial" not in sreq
+    sresp = pb.ScoreResponse.DESCRIPTOR.fields_by_name
+    for name in ("request_id", "score", "objects", "missed", "missed_labels", "notes", "timings", "model_version"):
+        assert name in sresp, name
+    assert pb.ScoredObject.DESCRIPTOR.fields_by_name["keep"].has_presence  # unset = not scored
 
 
 def test_round_trip_keeps_presence() -> None:

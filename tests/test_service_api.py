@@ -331,3 +331,97 @@ def test_rest_connections_disable_nagle() -> None:
             client.close()
     finally:
         lsock.close()
+
+
+# --------------------------------------------------------------------------- POST /v1/score
+def score_parts(frame, opts=None, **override):
+    """Multipart files for a score request: ``parts`` with ``labels`` instead of ``initial``."""
+    files = parts(frame, None, initial=None)
+    files["labels"] = ("labels.png", rio.encode_labels(frame[2]), "image/png")
+    p = json.loads(files["params"][1])
+    p.pop("seed")
+    for k, v in (opts or {}).items():
+        if v is None:
+            p.pop(k, None)
+        else:
+            p[k] = v
+    files["params"] = (None, json.dumps(p), "application/json")
+    for k, v in override.items():
+        if v is None:
+            files.pop(k, None)
+        else:
+            files[k] = v
+    return files
+
+
+def test_score_json_and_protobuf(http, server, frame) -> None:
+    rgb, depth, initial, intr = frame
+    r = http.post("/v1/score", files=score_parts(frame, {"request_id": "score-1", "min_size": 1200}))
+    assert r.status_code == 200, r.text
+    d = r.json()
+    assert d["request_id"] == "score-1" == r.headers["x-request-id"] and d["model_version"] == "stub-1"
+    ids = [int(i) for i in np.unique(initial) if i]
+    assert [o["id"] for o in d["objects"]] == ids and d["num_objects"] == len(ids)
+    for o in d["objects"]:
+        m = initial == o["id"]
+        assert o["area"] == int(m.sum()) and (o["keep"] is None) == (o["area"] < 1200)
+    assert 0.0 <= d["score"] <= 1.0 and d["missed"] == []
+    assert not rio.decode_labels(base64.b64decode(d["missed_labels"]["data"])).any()
+    assert {"queue_wait", "worker", "total"} <= set(d["timings"]) and d["width"] == 160 and d["height"] == 120
+    fg = np.ones(initial.shape, bool)
+    with RestClient(server.http_url) as c:
+        outs = [c.score(rgb, initial, depth, foreground=fg, intrinsics=intr, body=b, accept=a)
+                for b in ("multipart", "protobuf") for a in ("json", "protobuf")]
+    for o in outs[1:]:
+        assert o.score == pytest.approx(outs[0].score, abs=1e-6) and o.missed == outs[0].missed
+        assert [x["id"] for x in o.objects] == ids and np.array_equal(o.missed_labels, outs[0].missed_labels)
+    assert outs[0].missed and outs[0].missed_labels.max() == len(outs[0].missed)  # the uncovered strip
+
+
+def test_score_routes_are_documented_counted_and_negotiated(http, frame) -> None:
+    op = http.get("/openapi.json").json()["paths"]["/v1/score"]["post"]
+    assert {"multipart/form-data", "application/x-protobuf"} <= set(op["requestBody"]["content"])
+    assert "labels" in op["requestBody"]["content"]["multipart/form-data"]["schema"]["required"]
+    before = http.get("/metrics").text
+    assert http.post("/v1/score", files=score_parts(frame)).status_code == 200
+    r = http.post("/v1/score", files=score_parts(frame), headers={"Accept": "image/png"})
+    assert r.status_code == 406 and r.json()["field"] == "Accept"
+    after = http.get("/metrics").text
+    assert metric(after, "rice_requests_total", api="rest", route="/v1/score", status="200") - \
+        metric(before, "rice_requests_total", api="rest", route="/v1/score", status="200") == 1
+    assert metric(after, "rice_requests_total", api="rest", route="/v1/score", status="406") >= 1
+
+
+BAD_SCORE = [
+    ("wrong_size", dict(labels=("l.png", rio.encode_labels(np.ones((60, 80), np.uint16)), "image/png")), None, 400,
+     "labels"),
+    ("missing_labels", dict(labels=None), None, 400, "labels"),
+    ("initial_part", dict(initial=("i.png", rio.encode_labels(np.ones((120, 160), np.uint16)), "image/png")), None,
+     400, "initial"),
+    ("too_many_objects", dict(labels=("l.png", _too_many_objects(), "image/png")), None, 422, "labels"),
+    ("refine_param", {}, {"tree": {"iterations": 3}}, 400, "params.tree"),
+    ("min_size", {}, {"min_size": 0}, 400, "params.min_size"),
+    ("no_intrinsics", {}, {"intrinsics": None}, 400, "intrinsics"),
+    ("jpeg_labels", dict(labels=("l.jpg", b"\xff\xd8\xff" + b"\0" * 64, "image/jpeg")), None, 400, "labels"),
+]
+
+
+@pytest.mark.parametrize("case,files,params,status,field", BAD_SCORE, ids=[b[0] for b in BAD_SCORE])
+def test_bad_score_input_is_refused_before_a_worker(http, server, frame, case, files, params, status, field) -> None:
+    pool = server.server.pool
+    accepted = pool.counters["accepted"]
+    r = http.post("/v1/score", files=score_parts(frame, params, **files))
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    assert r.json()["field"] == field and r.json()["detail"]
+    assert pool.counters["accepted"] == accepted, "a bad request reached the pool"
+    r = http.post("/v1/score", content=b"\xff\xff garbage", headers={"Content-Type": "application/x-protobuf"})
+    assert r.status_code == 400 and r.json()["field"] == "body" and "ScoreRequest" in r.json()["detail"]
+
+
+def test_empty_initial_is_not_refused(http, frame) -> None:
+    empty = ("initial.png", rio.encode_labels(np.zeros((120, 160), np.uint16)), "image/png")
+    r = http.post("/v1/refine", files=parts(frame, initial=empty))
+    assert r.status_code == 200, r.text
+    d = r.json()
+    assert d["num_objects"] == 0 and any("initial segmentation was empty" in n for n in d["notes"])

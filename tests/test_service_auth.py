@@ -12,8 +12,11 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from service.client import GrpcClient, RestClient, RiceError
 from service.config import Settings
+from service.logs import JsonFormatter
 from service.server import ThreadedServer
 from service.testing import synthetic_frame
+
+from helpers import ServeProcess
 
 KEY = "s3cret-key-for-tests"
 
@@ -89,3 +92,75 @@ def test_tls_for_rest_and_grpc(tmp_path) -> None:
             httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=5)  # plain HTTP is not served
         with GrpcClient(f"localhost:{srv.server.grpc_port}", root_certificates=cert.read_bytes()) as g:
             assert g.refine(**frame_kw()).num_objects == N
+
+
+# --------------------------------------------------------------------------- the key in structured logs
+class _Capture(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+
+CLIENT_LOGGERS = ("httpx", "httpcore", "hpack", "h11")  # this test's own HTTP client, not the server
+
+
+def _leaks(records: list[logging.LogRecord], secret: str) -> list[str]:
+    """Every place ``secret`` shows in the records: message, any attribute (extra fields included), JSON line."""
+    fmt = JsonFormatter({"static": "x"})
+    found = []
+    for r in records:
+        texts = {"message": r.getMessage(), "json": fmt.format(r)}
+        texts.update({k: repr(v) for k, v in vars(r).items()})
+        found += [f"{r.name}: {k}" for k, t in texts.items() if secret in t]
+    return found
+
+
+def _use_the_key(url: str, target: str) -> None:
+    """Authenticated and refused calls on every route: REST header and Bearer, gRPC metadata."""
+    with RestClient(url, api_key=KEY) as rest:
+        assert rest.refine(**frame_kw()).num_objects == N
+        assert len(rest.score(labels=INITIAL, rgb=RGB, depth=DEPTH, intrinsics=INTR).objects) == N
+        assert rest.models()["model_version"]
+    assert httpx.get(url + "/v1/models", headers={"Authorization": f"Bearer {KEY}"}).status_code == 200
+    assert httpx.get(url + "/v1/models", headers={"X-API-Key": KEY + "-not-quite"}).status_code == 401
+    with GrpcClient(target, api_key=KEY) as g:
+        assert g.refine(**frame_kw()).num_objects == N
+        assert len(g.score(labels=INITIAL, rgb=RGB, depth=DEPTH, intrinsics=INTR).objects) == N
+    with pytest.raises(RiceError):
+        GrpcClient(target, api_key=KEY + "-not-quite").score(labels=INITIAL, rgb=RGB, depth=DEPTH, intrinsics=INTR)
+
+
+def test_the_key_is_in_no_log_record_nor_field(server) -> None:
+    cap = _Capture()
+    loggers = [logging.getLogger(), logging.getLogger("rice")]  # "rice" may not propagate (setup_logging)
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.addHandler(cap)
+        lg.setLevel(logging.DEBUG)
+    try:
+        _use_the_key(server.http_url, server.grpc_target)
+    finally:
+        for lg, lv in zip(loggers, levels):
+            lg.removeHandler(cap)
+            lg.setLevel(lv)
+    records = [r for r in cap.records if not r.name.startswith(CLIENT_LOGGERS)]
+    structured = [r for r in records if hasattr(r, "latency_ms")]
+    assert structured and any(getattr(r, "status", None) == 401 for r in structured), "no request log lines seen"
+    assert any(getattr(r, "method", None) == "/rice.v1.Refiner/Score" for r in structured)
+    assert _leaks(records, KEY) == []
+
+
+def test_the_key_is_not_in_the_json_logs_of_rice_serve() -> None:
+    """The real process (API and workers) at debug level, JSON logs on stderr, key given as a flag."""
+    srv = ServeProcess(["--api-key", KEY, "--log-level", "debug", "--workers-per-device", "1"])
+    try:
+        _use_the_key(srv.url, srv.grpc)
+    finally:
+        srv.close(graceful=True)
+    logged = srv.logged()
+    assert any(d.get("latency_ms") is not None and d.get("status") == 401 for d in logged), srv.lines[-20:]
+    assert any(d.get("method") == "/rice.v1.Refiner/Score" for d in logged)
+    assert not [line for line in srv.lines if KEY in line]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import re
@@ -61,13 +62,24 @@ def env() -> dict:
 
 
 def test_readme_curl_example(server, workdir: Path) -> None:
-    (code,) = [b for b in blocks("bash") if "curl" in b]
+    (code,) = [b for b in blocks("bash") if "/v1/refine" in b]
     out = subprocess.run(["bash", "-euo", "pipefail", "-c", localize(code, server)], cwd=workdir,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr + out.stdout
     assert re.search(r"x-rice-num-objects: 5", out.stdout, re.I), out.stdout
     labels = rio.read_labels(workdir / "refined.png")
     assert labels.shape == (120, 160) and labels.max() == 5
+
+
+def test_readme_score_curl_example(server, workdir: Path) -> None:
+    (code,) = [b for b in blocks("bash") if "/v1/score" in b]
+    out = subprocess.run(["bash", "-euo", "pipefail", "-c", localize(code, server)], cwd=workdir,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr + out.stdout
+    d = json.loads((workdir / "score.json").read_text())
+    assert 0.0 <= d["score"] <= 1.0 and [o["id"] for o in d["objects"]] == [1, 2, 3, 4, 5]
+    score, keeps = out.stdout.strip().split(" ", 1)
+    assert float(score) == d["score"] and len(ast.literal_eval(keeps)) == 5
 
 
 def test_readme_python_example(server, workdir: Path) -> None:
@@ -77,8 +89,9 @@ def test_readme_python_example(server, workdir: Path) -> None:
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert lines[0].startswith("5 (120, 160) uint16")
-    assert [ln.split()[0] for ln in lines[1:]] == ["frame-0", "frame-1", "frame-2"]
-    assert all(ln.endswith("5 None") for ln in lines[1:])
+    assert [ln.split()[0] for ln in lines[1:-1]] == ["frame-0", "frame-1", "frame-2"]
+    assert all(ln.endswith("5 None") for ln in lines[1:-1])
+    assert lines[-1].startswith("score ") and lines[-1].endswith("0 (120, 160)"), lines[-1]
 
 
 def test_robot_loop_example(server) -> None:
@@ -110,6 +123,22 @@ def test_rice_demo_and_client(server, tmp_path: Path) -> None:
         summary = json.loads(cli.stdout.strip().splitlines()[-1])
         assert summary["num_objects"] == 5 and any("tree.iterations clamped" in n for n in summary["notes"])
         assert rio.read_labels(tmp_path / "cli" / "labels.png").shape == (120, 160)
+
+
+def test_rice_client_score(server, tmp_path: Path) -> None:
+    rgb, depth, initial, intr = synthetic_frame(120, 160, 4)
+    frame_dir = write_frame(tmp_path / "frame", Frame(rgb=rgb, depth=depth, intrinsics=Intrinsics(*intr)),
+                            initial=initial)
+    for where in (["--grpc", server.grpc_target], ["--url", server.http_url]):
+        cli = subprocess.run([sys.executable, "-m", "service.cli", "client", *where, "--frame", str(frame_dir),
+                              "--score", "--out", str(tmp_path / "cli")],
+                             capture_output=True, text=True, timeout=60, env=env(), cwd=REPO)
+        assert cli.returncode == 0, cli.stderr
+        summary = json.loads(cli.stdout.strip().splitlines()[-1])
+        assert summary["num_objects"] == 5 and 0.0 <= summary["score"] <= 1.0
+        saved = json.loads((tmp_path / "cli" / "score.json").read_text())
+        assert saved["score"] == summary["score"] and [o["id"] for o in saved["objects"]] == [1, 2, 3, 4, 5]
+        assert rio.read_labels(tmp_path / "cli" / "missed_labels.png").shape == (120, 160)
 
 
 def test_rice_demo_without_the_bundled_frame_skips_cleanly(tmp_path: Path) -> None:

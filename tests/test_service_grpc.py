@@ -235,3 +235,64 @@ def test_stream_window_bounds_in_flight_frames(server, stub, frame) -> None:
     assert [r.request_id for r in out] == [f"w{i}" for i in range(7)]
     assert not any(r.HasField("error") for r in out), [r.error for r in out if r.HasField("error")]
     assert 2 <= peak[0] <= 3
+
+
+# --------------------------------------------------------------------------- Score
+def test_score_unary(stub, server, frame) -> None:
+    rgb, depth, initial, intr = frame
+    req = GrpcClient.request(rgb, initial, depth, intrinsics=intr)  # reuse its encoded images
+    msg = pb.ScoreRequest(request_id="sc-1", rgb=req.rgb, depth=req.depth, labels=req.initial,
+                          intrinsics=req.intrinsics, min_size=1200)
+    resp = stub.Score(msg, timeout=10)
+    assert resp.request_id == "sc-1" and resp.model_version == "stub-1" and 0.0 <= resp.score <= 1.0
+    ids = [int(i) for i in np.unique(initial) if i]
+    assert [o.id for o in resp.objects] == ids and resp.width == 160 and resp.height == 120
+    for o in resp.objects:  # keep is unset exactly for the masks under min_size
+        assert o.HasField("keep") == (o.area >= 1200) and o.area == int((initial == o.id).sum())
+    assert resp.missed_labels.encoding == pb.Image.PNG and not rio.decode_labels(resp.missed_labels.data).any()
+    with GrpcClient(server.grpc_target) as c:
+        out = c.score(rgb, initial, depth, foreground=np.ones(initial.shape, bool), intrinsics=intr, min_size=1200)
+    assert [o["keep"] is None for o in out.objects] == [not o.HasField("keep") for o in resp.objects]
+    assert out.missed and out.missed_labels.shape == (120, 160) and out.missed_labels.max() == len(out.missed)
+
+
+@pytest.mark.parametrize("mutate,field", [
+    (lambda r: r.labels.CopyFrom(pb.Image(encoding=pb.Image.PNG, data=rio.encode_labels(np.ones((60, 80), np.uint16)))),
+     "labels"),
+    (lambda r: r.ClearField("labels"), "labels"),
+    (lambda r: setattr(r, "min_size", 0), "min_size"),
+    (lambda r: setattr(r, "deadline_ms", -1), "deadline_ms"),
+], ids=["wrong_size", "no_labels", "min_size", "deadline"])
+def test_score_invalid_argument_names_the_field(stub, server, frame, mutate, field) -> None:
+    pool = server.server.pool
+    accepted = pool.counters["accepted"]
+    rgb, depth, initial, intr = frame
+    req = GrpcClient.request(rgb, initial, depth, intrinsics=intr)
+    msg = pb.ScoreRequest(rgb=req.rgb, depth=req.depth, labels=req.initial, intrinsics=req.intrinsics)
+    mutate(msg)
+    with pytest.raises(grpc.RpcError) as ei:
+        stub.Score(msg, timeout=10)
+    assert ei.value.code() == grpc.StatusCode.INVALID_ARGUMENT, ei.value.details()
+    assert dict(ei.value.trailing_metadata())["rice-error-field"] == field
+    assert pool.counters["accepted"] == accepted
+
+
+def test_score_metrics_and_corrupt_message(channel, server) -> None:
+    import httpx
+    from prometheus_client.parser import text_string_to_metric_families
+
+    call = channel.unary_unary("/rice.v1.Refiner/Score")
+    with pytest.raises(grpc.RpcError) as ei:
+        call(b"\xff\xff\xff garbage", timeout=5)
+    assert ei.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "ScoreRequest" in ei.value.details()
+    text = httpx.get(server.http_url + "/metrics").text
+    seen = {(s.labels.get("route"), s.labels.get("status")) for f in text_string_to_metric_families(text)
+            for s in f.samples if s.name == "rice_requests_total" and s.labels.get("api") == "grpc"}
+    assert ("/rice.v1.Refiner/Score", "INVALID_ARGUMENT") in seen
+
+
+def test_empty_initial_is_not_refused(stub, frame) -> None:
+    req = request(frame)
+    req.initial.CopyFrom(pb.Image(encoding=pb.Image.PNG, data=rio.encode_labels(np.zeros((120, 160), np.uint16))))
+    resp = stub.Refine(req, timeout=10)
+    assert resp.num_objects == 0 and any("initial segmentation was empty" in n for n in resp.notes)

@@ -222,3 +222,82 @@ class RefineResponse(_message.Message):
     num_objects: int
     error: Error
     def __init__(self, request_id: _Optional[str] = ..., labels: _Optional[_Union[Image, _Mapping]] = ..., uncertainty: _Optional[_Union[Image, _Mapping]] = ..., contour_mean: _Optional[_Union[Image, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectInfo, _Mapping]]] = ..., score: _Optional[float] = ..., stats: _Optional[_Union[TreeStats, _Mapping]] = ..., timings: _Optional[_Mapping[str, float]] = ..., partial: _Optional[bool] = ..., notes: _Optional[_Iterable[str]] = ..., model_version: _Optional[str] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., num_objects: _Optional[int] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...
+
+class ScoreRequest(_message.Message):
+    __slots__ = ("request_id", "rgb", "depth", "xyz", "labels", "foreground", "intrinsics", "depth_scale", "min_size", "deadline_ms")
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    RGB_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    XYZ_FIELD_NUMBER: _ClassVar[int]
+    LABELS_FIELD_NUMBER: _ClassVar[int]
+    FOREGROUND_FIELD_NUMBER: _ClassVar[int]
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SCALE_FIELD_NUMBER: _ClassVar[int]
+    MIN_SIZE_FIELD_NUMBER: _ClassVar[int]
+    DEADLINE_MS_FIELD_NUMBER: _ClassVar[int]
+    request_id: str
+    rgb: Image
+    depth: Image
+    xyz: Image
+    labels: Image
+    foreground: Image
+    intrinsics: Intrinsics
+    depth_scale: float
+    min_size: int
+    deadline_ms: float
+    def __init__(self, request_id: _Optional[str] = ..., rgb: _Optional[_Union[Image, _Mapping]] = ..., depth: _Optional[_Union[Image, _Mapping]] = ..., xyz: _Optional[_Union[Image, _Mapping]] = ..., labels: _Optional[_Union[Image, _Mapping]] = ..., foreground: _Optional[_Union[Image, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ..., min_size: _Optional[int] = ..., deadline_ms: _Optional[float] = ...) -> None: ...
+
+class ScoredObject(_message.Message):
+    __slots__ = ("id", "area", "bbox", "keep")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    AREA_FIELD_NUMBER: _ClassVar[int]
+    BBOX_FIELD_NUMBER: _ClassVar[int]
+    KEEP_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    area: int
+    bbox: _containers.RepeatedScalarFieldContainer[int]
+    keep: float
+    def __init__(self, id: _Optional[int] = ..., area: _Optional[int] = ..., bbox: _Optional[_Iterable[int]] = ..., keep: _Optional[float] = ...) -> None: ...
+
+class MissedRegion(_message.Message):
+    __slots__ = ("id", "area", "bbox", "keep")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    AREA_FIELD_NUMBER: _ClassVar[int]
+    BBOX_FIELD_NUMBER: _ClassVar[int]
+    KEEP_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    area: int
+    bbox: _containers.RepeatedScalarFieldContainer[int]
+    keep: float
+    def __init__(self, id: _Optional[int] = ..., area: _Optional[int] = ..., bbox: _Optional[_Iterable[int]] = ..., keep: _Optional[float] = ...) -> None: ...
+
+class ScoreResponse(_message.Message):
+    __slots__ = ("request_id", "score", "objects", "missed", "missed_labels", "notes", "timings", "model_version", "width", "height")
+    class TimingsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    SCORE_FIELD_NUMBER: _ClassVar[int]
+    OBJECTS_FIELD_NUMBER: _ClassVar[int]
+    MISSED_FIELD_NUMBER: _ClassVar[int]
+    MISSED_LABELS_FIELD_NUMBER: _ClassVar[int]
+    NOTES_FIELD_NUMBER: _ClassVar[int]
+    TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    request_id: str
+    score: float
+    objects: _containers.RepeatedCompositeFieldContainer[ScoredObject]
+    missed: _containers.RepeatedCompositeFieldContainer[MissedRegion]
+    missed_labels: Image
+    notes: _containers.RepeatedScalarFieldContainer[str]
+    timings: _containers.ScalarMap[str, float]
+    model_version: str
+    width: int
+    height: int
+    def __init__(self, request_id: _Optional[str] = ..., score: _Optional[float] = ..., objects: _Optional[_Iterable[_Union[ScoredObject, _Mapping]]] = ..., missed: _Optional[_Iterable[_Union[MissedRegion, _Mapping]]] = ..., missed_labels: _Optional[_Union[Image, _Mapping]] = ..., notes: _Optional[_Iterable[str]] = ..., timings: _Optional[_Mapping[str, float]] = ..., model_version: _Optional[str] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...

@@ -45,6 +45,11 @@ class RefinerStub:
                 request_serializer=rice_dot_v1_dot_refiner__pb2.RefineRequest.SerializeToString,
                 response_deserializer=rice_dot_v1_dot_refiner__pb2.RefineResponse.FromString,
                 _registered_method=True)
+        self.Score = channel.unary_unary(
+                '/rice.v1.Refiner/Score',
+                request_serializer=rice_dot_v1_dot_refiner__pb2.ScoreRequest.SerializeToString,
+                response_deserializer=rice_dot_v1_dot_refiner__pb2.ScoreResponse.FromString,
+                _registered_method=True)
 
 
 class RefinerServicer:
@@ -75,6 +80,14 @@ class RefinerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Score(self, request, context):
+        """SGS-Net's estimate of the quality of any segmentation (no refinement):
+        a robot can decide to look again before it grasps. Same errors as Refine.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_RefinerServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -87,6 +100,11 @@ def add_RefinerServicer_to_server(servicer, server):
                     servicer.RefineStream,
                     request_deserializer=rice_dot_v1_dot_refiner__pb2.RefineRequest.FromString,
                     response_serializer=rice_dot_v1_dot_refiner__pb2.RefineResponse.SerializeToString,
+            ),
+            'Score': grpc.unary_unary_rpc_method_handler(
+                    servicer.Score,
+                    request_deserializer=rice_dot_v1_dot_refiner__pb2.ScoreRequest.FromString,
+                    response_serializer=rice_dot_v1_dot_refiner__pb2.ScoreResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -144,6 +162,33 @@ class Refiner:
             '/rice.v1.Refiner/RefineStream',
             rice_dot_v1_dot_refiner__pb2.RefineRequest.SerializeToString,
             rice_dot_v1_dot_refiner__pb2.RefineResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Score(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/rice.v1.Refiner/Score',
+            rice_dot_v1_dot_refiner__pb2.ScoreRequest.SerializeToString,
+            rice_dot_v1_dot_refiner__pb2.ScoreResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -1,0 +1,35 @@
+"""The FastAPI app: state, middleware, error handlers and the routers."""
+
+from __future__ import annotations
+
+from fastapi import FastAPI
+
+import rice_engine
+
+from ..config import Settings
+from ..core import RefineCore
+from ..metrics import ServiceMetrics
+from ..pool import WorkerPool
+from .middleware import ObserveMiddleware
+from .problems import install_handlers
+from .routes import ROUTERS
+
+
+def create_app(settings: Settings, pool: WorkerPool, metrics: ServiceMetrics) -> FastAPI:
+    app = FastAPI(
+        title="RICE refinement service",
+        version=rice_engine.__version__,
+        description=("Refines instance masks of unseen objects in cluttered RGB-D scenes (RICE, CoRL 2021). "
+                     "Send an RGB-D frame and an initial segmentation; get a refined segmentation, per-pixel "
+                     "contour uncertainty and per-object confidence. `POST /v1/score` estimates the quality of "
+                     "any segmentation without refining it. The same API exists over gRPC (rice.v1.Refiner)."),
+    )
+    app.state.settings = settings
+    app.state.pool = pool
+    app.state.metrics = metrics
+    app.state.core = RefineCore(settings, pool, metrics)
+    app.add_middleware(ObserveMiddleware, settings=settings, metrics=metrics)
+    install_handlers(app)
+    for router in ROUTERS:
+        app.include_router(router)
+    return app

@@ -1,0 +1,118 @@
+"""Response models and request-body descriptions (they document the API; handlers build plain dicts)."""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Optional
+
+from pydantic import BaseModel, Field
+
+from .. import codecs
+from .deps import PROTOBUF
+
+
+class ImageOut(BaseModel):
+    encoding: str = Field(description="png, or raw (little-endian float32)", examples=["png"])
+    data: str = Field(description="base64 of the PNG / raw bytes")
+    dtype: Optional[str] = Field(None, description="raw only", examples=["float32"])
+    shape: Optional[list[int]] = Field(None, description="raw only: [H, W]")
+
+
+class ObjectOut(BaseModel):
+    id: int
+    area: int
+    bbox: list[int] = Field(description="x0, y0, x1, y1 (exclusive)")
+    confidence: float = Field(description="fraction of tree leaves holding this mask")
+    op: str = Field(description="initial, split, merge or add")
+
+
+class RefineResponseJSON(BaseModel):
+    request_id: str
+    model_version: str
+    width: int
+    height: int
+    num_objects: int
+    labels: Optional[ImageOut] = Field(None, description="uint16 PNG, ids 1..N")
+    uncertainty: Optional[ImageOut] = Field(None, description="uint8 PNG (× 255) or raw float32")
+    contour_mean: Optional[ImageOut] = None
+    objects: list[ObjectOut]
+    score: float
+    stats: dict[str, Any]
+    timings: dict[str, float] = Field(description="seconds per engine stage, plus queue_wait, worker, service, total")
+    partial: bool = Field(description="the deadline ended the search; the best graph so far")
+    notes: list[str] = Field(description="e.g. budgets clamped to server limits")
+
+
+class ScoredObjectOut(BaseModel):
+    id: int = Field(description="the id in the request's labels")
+    area: int
+    bbox: list[int] = Field(description="x0, y0, x1, y1 (exclusive)")
+    keep: Optional[float] = Field(description="1 − DeleteNet's delete probability; null: under min_size, not scored")
+
+
+class MissedOut(BaseModel):
+    id: int = Field(description="its value in missed_labels")
+    area: int
+    bbox: list[int] = Field(description="x0, y0, x1, y1 (exclusive)")
+    keep: float = Field(description="DeleteNet's probability that this uncovered foreground region is an object")
+
+
+class ScoreResponseJSON(BaseModel):
+    request_id: str
+    model_version: str
+    width: int
+    height: int
+    score: float = Field(description="SGS-Net's estimate of 0.8·F + 0.2·F@.75 against the unknown truth, in [0, 1]")
+    num_objects: int
+    objects: list[ScoredObjectOut] = Field(description="every id of the labels, in increasing order")
+    missed: list[MissedOut] = Field(description="foreground no mask covers (the Add operation's candidates)")
+    missed_labels: ImageOut = Field(description="uint16 PNG: missed region i painted i, 0 elsewhere")
+    timings: dict[str, float] = Field(description="seconds per engine stage, plus queue_wait, worker, service, total")
+    notes: list[str]
+
+
+def _multipart(labels: str, labels_doc: str, required: list[str], example: dict, options: str) -> dict:
+    return {
+        "schema": {
+            "type": "object",
+            "required": required,
+            "properties": {
+                "rgb": {"type": "string", "format": "binary", "description": "PNG/JPEG, or .npy uint8 H×W×3"},
+                "depth": {"type": "string", "format": "binary",
+                          "description": "uint16 PNG (× params.depth_scale metres) or .npy float32 metres"},
+                "xyz": {"type": "string", "format": "binary", "description": ".npy float32 H×W×3 metres"},
+                labels: {"type": "string", "format": "binary", "description": labels_doc},
+                "foreground": {"type": "string", "format": "binary", "description": "mask PNG (non-zero)"},
+                "params": {"type": "string", "description": f"JSON object, see {options}",
+                           "example": json.dumps(example)},
+            },
+        },
+        "encoding": {"params": {"contentType": "application/json"}},
+    }
+
+
+REFINE_OPENAPI = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": _multipart("initial", "uint8/uint16 label PNG", ["rgb", "initial"],
+                                              codecs.PARAMS_EXAMPLE, "RefineOptions"),
+            PROTOBUF: {"schema": {"type": "string", "format": "binary",
+                                  "description": "a serialized rice.v1.RefineRequest"}},
+        },
+    },
+}
+
+SCORE_OPENAPI = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": _multipart("labels", "uint8/uint16 label PNG: the segmentation to score",
+                                              ["rgb", "labels"], codecs.SCORE_PARAMS_EXAMPLE,
+                                              "ScoreOptions (intrinsics, depth_scale, min_size, deadline_ms, "
+                                              "request_id)"),
+            PROTOBUF: {"schema": {"type": "string", "format": "binary",
+                                  "description": "a serialized rice.v1.ScoreRequest"}},
+        },
+    },
+}
