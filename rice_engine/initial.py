@@ -11,6 +11,11 @@ Algorithm (``segment``), all vectorised (numpy, OpenCV, scipy.ndimage):
    and the foreground is what stands ``min_height``–``max_height`` above it
    and over its extent (``geometry.fit_table_plane`` / ``foreground_mask``),
    unless the caller passes ``foreground``. No plane → no objects (all 0).
+   In a room seen from afar the best plane can be the floor: when a second plane,
+   parallel to it within ``TABLE_PARALLEL_DEG`` = 10°, lies more than
+   ``max_height`` above it (higher than any object, so not an object's top) and
+   holds at least ``TABLE_MIN_FRACTION`` = 10 % of the valid points, that plane is
+   the table.
 2. **Holes.** Every invalid-depth pixel gets the depth and 3-D point of its
    nearest valid pixel (``distance_transform_edt(..., return_indices=True)``).
    Invalid pixels join the region to segment when they form a hole enclosed by
@@ -40,7 +45,12 @@ Algorithm (``segment``), all vectorised (numpy, OpenCV, scipy.ndimage):
    two normals exceeds ``normal_angle_deg`` *and* the surface folds concavely
    between them, (p₂ − p₁)·(n₂ − n₁) < 0 (normals converge, as in a valley;
    diverging normals are a convex edge of one object, e.g. the corner of a
-   box, and are not cut). Touching objects meet in concave creases.
+   box, and are not cut). Touching objects meet in concave creases. A gentler
+   concave fold, more than ``colour_angle_deg`` (10°), is a boundary where the
+   colour changes too: the two samples' CIELAB colours (box-smoothed like the
+   points) differ by ΔE*76 > ``COLOUR_DELTA_E`` = 20 (one object resting on or
+   against another of another colour; print on a flat face has no fold, and a
+   bent face of one colour no colour change).
 5. **Components.** 4-connected components of the region minus all boundary
    pixels (``cv2.connectedComponentsWithStats``); those of at least
    ``min_size`` px are kept as objects.
@@ -51,11 +61,23 @@ Algorithm (``segment``), all vectorised (numpy, OpenCV, scipy.ndimage):
    connected piece of the region with no kept component (an object the cues
    cut into fragments) becomes one object if it has ``min_size`` px; smaller
    ones are dropped.
+7. **What is not an object** (table-plane foreground only; a caller's
+   foreground is taken as it is). A segment's height is the 95th percentile of
+   its points' heights above the table (robust to a few stray points). Dropped:
+   segments lower than ``min_peak`` (2 cm: the foreground starts at 1 cm, and a
+   bent sheet of paper, a warped board edge or a carpet beyond the table rises
+   1–2 cm); slabs, lower than ``SLAB_HEIGHT`` = 5 cm and longer than
+   ``SLAB_LENGTH`` = 30 cm over the table (the length of a uniform strip with the
+   spread of the segment's footprint along its main axis) — keyboards, mats,
+   trays; tabletop objects that low are smaller; and, with ``border_cut``,
+   segments cut by the top or a side border of the image: in a view of a table
+   what leaves the image there is the surroundings (monitor, keyboard, cables,
+   the table's far edge). The bottom border, next to the camera, is exempt.
 
 Ids are contiguous, 1..N (``relabel_sequential``); 0 is background.
 The pixel parameters (``smooth_px``, ``crease_offset``, ``min_size``) suit
 640×480 views of a table from 0.5–1.5 m; scale them with the image for other
-resolutions. About 0.1–0.2 s per 640×480 frame on one CPU core.
+resolutions. About 0.3 s per 640×480 frame on one CPU core.
 """
 
 from __future__ import annotations
@@ -71,30 +93,61 @@ import numpy as np
 from scipy import ndimage
 
 from . import io
-from .geometry import fit_table_plane, foreground_mask, valid_mask
+from .geometry import Plane, fit_table_plane, foreground_mask, valid_mask
 from .viz import overlay  # noqa: F401  (re-exported: rice segment --viz)
 from .types import Frame, InputError, relabel_sequential
 
 __all__ = ["segment", "overlay", "register"]
 
+TABLE_PARALLEL_DEG = 10.0  # a table above the fitted floor is parallel to it within this angle (step 1)
+TABLE_MIN_FRACTION = 0.1  # ... and holds at least this share of the valid points
 HOLE_CLOSE_PX = 7  # invalid gaps up to ~2× this wide inside an object's outline join it (step 2)
+COLOUR_DELTA_E = 20.0  # CIELAB ΔE*76 between two samples that is a colour change (step 4)
+PEAK_QUANTILE = 0.95  # a segment's height above the table is this quantile of its points' (step 7)
+SLAB_HEIGHT = 0.05  # m: a segment lower than this ...
+SLAB_LENGTH = 0.30  # m: ... and longer than this over the table is a slab (keyboard, mat, tray), not an object
 
 
 # --------------------------------------------------------------------------- region and holes
 def _foreground(frame: Frame, xyz: np.ndarray, valid: np.ndarray, foreground: Optional[np.ndarray],
-                min_height: float, max_height: float, seed: int) -> np.ndarray:
-    """bool H×W: the caller's foreground, or the objects above the fitted table plane."""
+                min_height: float, max_height: float, seed: int) -> tuple[np.ndarray, Optional[Plane]]:
+    """(bool H×W: the caller's foreground, or the objects above the fitted table plane; that plane)."""
     if foreground is not None:
         fg = np.asarray(foreground)
         if fg.ndim == 3 and fg.shape[2] == 1:
             fg = fg[..., 0]
         if fg.shape != valid.shape:
             raise InputError("foreground", f"expected a mask of shape {valid.shape} to match rgb, got {fg.shape}")
-        return fg.astype(bool)
+        return fg.astype(bool), None
+    plane = _table_plane(xyz, valid, max_height, seed)
+    if plane is None:
+        return np.zeros(valid.shape, dtype=bool), None
+    return foreground_mask(xyz, plane, min_height=min_height, max_height=max_height, valid=valid), plane
+
+
+def _table_plane(xyz: np.ndarray, valid: np.ndarray, max_height: float, seed: int) -> Optional[Plane]:
+    """The supporting plane: the dominant plane, or a parallel plane above it that is a table on that floor.
+
+    ``fit_table_plane`` returns the plane with the most (row-weighted) points; in a room
+    seen from a distance that can be the floor below the table. When a plane parallel to
+    it (within ``TABLE_PARALLEL_DEG``) lies more than ``max_height`` above it — higher
+    than any object the foreground admits, so it cannot be the top of an object — and
+    holds at least ``TABLE_MIN_FRACTION`` of the valid points, that higher plane is the table.
+    """
     plane = fit_table_plane(xyz, valid, seed=seed)
     if plane is None:
-        return np.zeros(valid.shape, dtype=bool)
-    return foreground_mask(xyz, plane, min_height=min_height, max_height=max_height, valid=valid)
+        return None
+    with np.errstate(invalid="ignore"):
+        high = valid & (plane.signed_distance(xyz) > max_height)
+    n_valid = int(valid.sum())
+    if high.sum() < TABLE_MIN_FRACTION * n_valid:
+        return plane
+    upper = fit_table_plane(xyz, high, seed=seed)
+    if upper is None or float(upper.inlier_fraction) * high.sum() < TABLE_MIN_FRACTION * n_valid:
+        return plane
+    if float(np.dot(upper.normal, plane.normal)) < np.cos(np.deg2rad(TABLE_PARALLEL_DEG)):
+        return plane
+    return upper
 
 
 def _inner_holes(core: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -146,6 +199,13 @@ def _depth_edges(z: np.ndarray, depth_jump: float) -> np.ndarray:
     return (zmax - zmin) > np.float32(depth_jump) * zmin
 
 
+def _lab(rgb: np.ndarray, smooth_px: int) -> list:
+    """The three float32 h×w CIELAB planes (L 0–100) of uint8 h×w×3 RGB, box-smoothed like the points."""
+    img = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.float32) * np.float32(1 / 255), cv2.COLOR_RGB2Lab)
+    k = max(int(smooth_px), 1)
+    return [cv2.blur(np.ascontiguousarray(img[..., c]), (k, k), borderType=cv2.BORDER_REPLICATE) for c in range(3)]
+
+
 def _normals(xyz: np.ndarray, weight: np.ndarray, smooth_px: int) -> tuple[list, list, np.ndarray]:
     """(points [X, Y, Z], unit normals [nx, ny, nz] towards the camera, bool ok), each plane float32 h×w.
 
@@ -169,9 +229,12 @@ def _normals(xyz: np.ndarray, weight: np.ndarray, smooth_px: int) -> tuple[list,
     return pts, [c * scale for c in n], ok
 
 
-def _crease_edges(pts: list, n: list, ok: np.ndarray, offset: int, angle_deg: float) -> np.ndarray:
+def _crease_edges(pts: list, n: list, ok: np.ndarray, offset: int, angle_deg: float,
+                  lab: Optional[list] = None, colour_angle_deg: float = 0.0) -> np.ndarray:
     """bool h×w: pixels between two samples ``offset`` px before and after them (along rows, then
-    columns) whose normals differ by more than ``angle_deg`` and fold concavely, (p₂−p₁)·(n₂−n₁) < 0.
+    columns) whose normals differ by more than ``angle_deg`` and fold concavely, (p₂−p₁)·(n₂−n₁) < 0;
+    with ``lab`` (the three float32 h×w CIELAB planes) also where they fold concavely by more
+    than ``colour_angle_deg`` and differ in colour by more than ``COLOUR_DELTA_E``.
 
     ``pts``, ``n``: the three float32 h×w planes of the points and unit normals.
     """
@@ -179,6 +242,8 @@ def _crease_edges(pts: list, n: list, ok: np.ndarray, offset: int, angle_deg: fl
     out = np.zeros((h, w), dtype=bool)
     r = max(int(offset), 1)
     cos_t = np.float32(np.cos(np.deg2rad(angle_deg)))
+    cos_c = np.float32(np.cos(np.deg2rad(colour_angle_deg)))
+    de2_t = np.float32(COLOUR_DELTA_E * COLOUR_DELTA_E)
     for axis in (0, 1):
         if (h, w)[axis] <= 2 * r:
             continue
@@ -187,10 +252,74 @@ def _crease_edges(pts: list, n: list, ok: np.ndarray, offset: int, angle_deg: fl
         sb = (after, slice(None)) if axis == 0 else (slice(None), after)
         cos = n[0][sa] * n[0][sb] + n[1][sa] * n[1][sb] + n[2][sa] * n[2][sb]
         fold = sum((pts[c][sb] - pts[c][sa]) * (n[c][sb] - n[c][sa]) for c in range(3))
-        cut = ok[sa] & ok[sb] & (cos < cos_t) & (fold < 0)
+        conc = ok[sa] & ok[sb] & (fold < 0)
+        cut = conc & (cos < cos_t)
+        if lab is not None and colour_angle_deg > 0:
+            de2 = sum((lab[c][sb] - lab[c][sa]) ** 2 for c in range(3))
+            cut |= conc & (cos < cos_c) & (de2 > de2_t)
         mid = (slice(r, h - r), slice(None)) if axis == 0 else (slice(None), slice(r, w - r))
         out[mid] |= cut
     return out
+
+
+# --------------------------------------------------------------------------- object rules
+def _label_quantile(lab: np.ndarray, val: np.ndarray, n: int, q: float) -> np.ndarray:
+    """float64 n: the ``q`` quantile (lower) of ``val`` over the entries of each label 0..n-1 of
+    ``lab`` (int64, same length); NaN for a label without entries."""
+    order = np.lexsort((val, lab))
+    cnt = np.bincount(lab, minlength=n)
+    start = np.cumsum(cnt) - cnt
+    out = np.full(n, np.nan)
+    has = cnt > 0
+    out[has] = val[order][start[has] + np.floor(q * (cnt[has] - 1)).astype(np.int64)]
+    return out
+
+
+def _plane_axes(normal: np.ndarray) -> np.ndarray:
+    """float64 3×2: two orthonormal directions in the plane with unit ``normal``."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(normal, a)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(normal, e1)], axis=1)
+
+
+def _label_length(lab: np.ndarray, uv: np.ndarray, n: int) -> np.ndarray:
+    """float64 n: per label, the length of a uniform strip with the spread of its 2-D points ``uv``
+    (N×2) along their principal axis, √(12 λ_max) of their covariance (robust to stray points)."""
+    cnt = np.maximum(np.bincount(lab, minlength=n), 1)
+    d = [uv[:, i] - (np.bincount(lab, uv[:, i], minlength=n) / cnt)[lab] for i in range(2)]
+    suu, svv, suv = (np.bincount(lab, x * y, minlength=n) / cnt for x, y in ((d[0], d[0]), (d[1], d[1]), (d[0], d[1])))
+    lmax = 0.5 * (suu + svv) + np.sqrt(0.25 * (suu - svv) ** 2 + suv ** 2)
+    return np.sqrt(12.0 * lmax)
+
+
+def _drop_non_objects(labels: np.ndarray, xyz: np.ndarray, valid: np.ndarray, plane: Plane,
+                      image_edges: tuple[bool, bool, bool], min_peak: float, border_cut: bool) -> np.ndarray:
+    """int32 h×w ``labels`` with the segments that step 7 rejects set to 0.
+
+    ``xyz`` (float32 h×w×3), ``valid`` (bool h×w): the window's cloud; ``image_edges``: whether
+    the window's top, left and right edges are the image's.
+    """
+    n = int(labels.max()) + 1
+    if n <= 1:
+        return labels
+    m = (labels > 0) & valid
+    lab = labels[m].astype(np.int64)
+    pts = xyz[m].astype(np.float64)
+    normal = np.asarray(plane.normal, np.float64)
+    peak = _label_quantile(lab, pts @ normal + plane.offset, n, PEAK_QUANTILE)
+    with np.errstate(invalid="ignore"):
+        bad = ~(peak >= min_peak)  # too low (or no valid point)
+        low = peak < SLAB_HEIGHT
+    if low.any():
+        length = _label_length(lab, pts @ _plane_axes(normal), n)
+        bad |= low & (length > SLAB_LENGTH)
+    if border_cut:
+        for edge, line in zip(image_edges, (labels[0], labels[:, 0], labels[:, -1])):
+            if edge:
+                bad[line] = True
+    bad[0] = False
+    return np.where(bad[labels], 0, labels) if bad.any() else labels
 
 
 # --------------------------------------------------------------------------- components
@@ -229,6 +358,7 @@ def _components(region: np.ndarray, boundary: np.ndarray, min_size: int) -> np.n
 def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: int = 250,
             depth_jump: float = 0.02, normal_angle_deg: float = 30.0, smooth_px: int = 5,
             crease_offset: int = 3, min_height: float = 0.01, max_height: float = 0.5,
+            min_peak: float = 0.02, colour_angle_deg: float = 10.0, border_cut: bool = True,
             seed: int = 0) -> np.ndarray:
     """uint16 H×W initial instance labels of ``frame`` (ids 1..N, 0 background); see the module docstring.
 
@@ -236,8 +366,11 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
     the fitted table plane, ``min_height``–``max_height`` metres). ``depth_jump`` is
     relative to depth; ``normal_angle_deg`` the smallest concave crease that is cut;
     ``min_size`` the smallest object in pixels; ``smooth_px`` and ``crease_offset``
-    the normal smoothing box and the crease sampling distance in pixels; ``seed`` the
-    plane fit's RANSAC seed.
+    the normal smoothing box and the crease sampling distance in pixels;
+    ``colour_angle_deg`` the smallest concave fold cut where the colour changes too (0: off);
+    ``min_peak`` the height in metres an object must reach above the table;
+    ``border_cut`` drops segments cut by the top or a side image border (step 7);
+    ``seed`` the plane fit's RANSAC seed.
     """
     if min_size < 1:
         raise InputError("min_size", f"must be at least 1, got {min_size}")
@@ -245,11 +378,15 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
         raise InputError("depth_jump", f"must be a positive fraction of depth, got {depth_jump}")
     if not (np.isfinite(normal_angle_deg) and 0 < normal_angle_deg < 180):
         raise InputError("normal_angle_deg", f"must be in (0, 180), got {normal_angle_deg}")
+    if not (np.isfinite(colour_angle_deg) and 0 <= colour_angle_deg < 180):
+        raise InputError("colour_angle_deg", f"must be in [0, 180), got {colour_angle_deg}")
+    if not np.isfinite(min_peak):
+        raise InputError("min_peak", f"must be a height in metres, got {min_peak}")
     xyz = np.asarray(frame.point_cloud(), dtype=np.float32)
     valid = valid_mask(xyz)
     h, w = valid.shape
     out = np.zeros((h, w), dtype=np.uint16)
-    fg = _foreground(frame, xyz, valid, foreground, min_height, max_height, seed)
+    fg, plane = _foreground(frame, xyz, valid, foreground, min_height, max_height, seed)
     core = fg & valid
     if not core.any():
         return out
@@ -270,9 +407,12 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
     edges = cv2.dilate(_depth_edges(np.ascontiguousarray(xyz_f[..., 2]), depth_jump).astype(np.uint8),
                        np.ones((3, 3), np.uint8)) > 0
     pts, nrm, ok = _normals(xyz_c, valid_c & ~edges, smooth_px)
-    boundary = edges | _crease_edges(pts, nrm, ok, crease_offset, normal_angle_deg)
+    lab = _lab(frame.rgb[win], smooth_px) if colour_angle_deg > 0 else None
+    boundary = edges | _crease_edges(pts, nrm, ok, crease_offset, normal_angle_deg, lab, colour_angle_deg)
 
     labels = _components(region, boundary, int(min_size))
+    if plane is not None:  # step 7; a caller's foreground is taken as it is
+        labels = _drop_non_objects(labels, xyz_c, valid_c, plane, (r0 == 0, c0 == 0, c1 == w), min_peak, border_cut)
     out[win] = labels.astype(np.uint16)
     return relabel_sequential(out)
 
@@ -298,6 +438,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--depth-jump", type=float, default=0.02, help="relative depth discontinuity (default: 0.02)")
     p.add_argument("--normal-angle", type=float, default=30.0, metavar="DEG",
                    help="smallest concave crease angle cut, degrees (default: 30)")
+    p.add_argument("--min-peak", type=float, default=0.02, metavar="M",
+                   help="height an object must reach above the table, metres (default: 0.02)")
+    p.add_argument("--keep-border-cut", action="store_true",
+                   help="keep segments cut by the top or a side image border (default: drop them)")
     p.set_defaults(func=_run)
 
 
@@ -313,7 +457,8 @@ def _run(args: argparse.Namespace) -> int:
             fg = io.decode_mask(args.foreground.read_bytes(), "foreground")
         t0 = time.perf_counter()
         labels = segment(frame, foreground=fg, min_size=args.min_size, depth_jump=args.depth_jump,
-                         normal_angle_deg=args.normal_angle)
+                         normal_angle_deg=args.normal_angle, min_peak=args.min_peak,
+                         border_cut=not args.keep_border_cut)
         dt = time.perf_counter() - t0
     except InputError as e:
         print(f"rice segment: error: {e}", file=sys.stderr)
