@@ -12,6 +12,7 @@ import pytest
 
 from rice_engine import Frame, InputError, Intrinsics, io
 from rice_engine.data.noise import augment_frame
+from rice_engine.geometry import fit_table_plane, valid_mask
 from rice_engine.initial import overlay, register, segment
 from rice_engine.metrics import frame_metrics
 
@@ -26,14 +27,18 @@ def _intrinsics(h: int, w: int) -> Intrinsics:
     return Intrinsics(f, f, (w - 1) / 2, (h - 1) / 2)
 
 
-def _table_depth(h: int, w: int, intr: Intrinsics) -> np.ndarray:
-    """float32 h×w z-depth of the plane through (0, 0.35, 0.9) m with normal (0, −cos e, −sin e)."""
-    n = np.array([0.0, -np.cos(ELEVATION), -np.sin(ELEVATION)])
-    p0 = np.array([0.0, 0.35, 0.9])
+TABLE_NORMAL = np.array([0.0, -np.cos(ELEVATION), -np.sin(ELEVATION)])  # unit, towards the camera
+TABLE_POINT = np.array([0.0, 0.35, 0.9])
+
+
+def _table_depth(h: int, w: int, intr: Intrinsics, lift: float = 0.0) -> np.ndarray:
+    """float32 h×w z-depth of the plane through (0, 0.35, 0.9) m with normal (0, −cos e, −sin e),
+    or of the parallel plane ``lift`` m above it (towards the camera; negative: below)."""
     u = (np.arange(w) - intr.cx) / intr.fx
     v = (np.arange(h) - intr.cy) / intr.fy
+    n = TABLE_NORMAL
     nr = n[0] * u[None, :] + n[1] * v[:, None] + n[2]
-    return (float(n @ p0) / nr).astype(np.float32)
+    return ((float(n @ TABLE_POINT) + lift) / nr).astype(np.float32)
 
 
 class Scene:
@@ -70,6 +75,27 @@ class Scene:
         self.rgb[y0:y1, x0:x1] = self.rng.integers(30, 230, 3)
         self.labels[y0:y1, x0:x1] = k
         return k
+
+    def lay(self, y0: int, x0: int, y1: int, x1: int, height: float, label: bool = True) -> int:
+        """A flat slab lying on the table: its top face, ``height`` m above the table, fills the image
+        rectangle (a trapezoid on the table); ``label`` False leaves it background in the labels."""
+        lifted = _table_depth(*self.depth.shape, self.intr, lift=height)
+        self.depth[y0:y1, x0:x1] = lifted[y0:y1, x0:x1]
+        self.rgb[y0:y1, x0:x1] = self.rng.integers(30, 230, 3)
+        if not label:
+            self.labels[y0:y1, x0:x1] = 0
+            return 0
+        k = int(self.labels.max()) + 1
+        self.labels[y0:y1, x0:x1] = k
+        return k
+
+    def footprint(self, y0: int, x0: int, y1: int, x1: int, height: float) -> tuple[float, float]:
+        """(width, depth) in metres on the table of the top face that ``lay`` makes (along its first row / column)."""
+        def point(r: int, c: int) -> np.ndarray:
+            ray = np.array([(c - self.intr.cx) / self.intr.fx, (r - self.intr.cy) / self.intr.fy, 1.0])
+            return (float(TABLE_NORMAL @ TABLE_POINT) + height) / float(TABLE_NORMAL @ ray) * ray
+        a = point(y0, x0)
+        return float(np.linalg.norm(point(y0, x1 - 1) - a)), float(np.linalg.norm(point(y1 - 1, x0) - a))
 
     def frame(self, noise_seed: int | None = None) -> Frame:
         f = Frame(self.rgb.copy(), depth=self.depth.copy(), intrinsics=self.intr)
@@ -204,6 +230,64 @@ def test_small_components_dropped_or_merged():
     assert int(segment(s.frame(), min_size=30).max()) == 3
 
 
+def test_flat_slab_and_low_patch_on_the_table_are_not_objects():
+    # A keyboard-like slab (46 × 17 cm, 2.5 cm tall), a sheet of paper curling 1.2 cm up, and two
+    # objects: a box and a packet lying flat (13 × 8.5 cm, 3 cm tall: lower than the slab, but small).
+    s = Scene()
+    slab = (150, 95, 195, 225)
+    width, depth = s.footprint(*slab, height=0.025)
+    assert 0.40 < width < 0.50 and 0.15 < depth < 0.20  # the test's own geometry: keyboard-sized
+    s.lay(*slab, height=0.025, label=False)
+    s.lay(185, 30, 210, 65, height=0.012, label=False)
+    box = s.add(30, 130, 100, 190, height=0.08)
+    packet = s.lay(190, 250, 215, 290, height=0.03)
+    assert max(s.footprint(190, 250, 215, 290, 0.03)) < 0.15
+    pred = segment(s.frame())
+    assert int(pred.max()) == 2
+    assert all(_best_f(pred, s.labels, k)[1] > 0.9 for k in (box, packet))
+    assert (pred[slab[0]:slab[2], slab[1]:slab[3]] == 0).all()
+    assert (pred[185:210, 30:65] == 0).all()
+    # without the slab rule's reason (shorter than 30 cm) the same slab would be an object
+    short = Scene()
+    short.lay(150, 130, 195, 190, height=0.025)
+    assert short.footprint(150, 130, 195, 190, 0.025)[0] < 0.25
+    assert _best_f(segment(short.frame()), short.labels, 1)[1] > 0.9
+
+
+def test_segments_cut_by_the_far_or_side_border_are_dropped():
+    s = Scene()
+    top = s.add(0, 130, 50, 190, height=0.08)  # leaves the image at the far side (top)
+    left = s.add(90, 0, 150, 50, height=0.08)
+    bottom = s.add(190, 130, 240, 190, height=0.06)  # next to the camera: kept
+    inner = s.add(80, 200, 150, 260, height=0.06)
+    pred = segment(s.frame())
+    assert int(pred.max()) == 2
+    assert (pred[s.labels == top] == 0).all() and (pred[s.labels == left] == 0).all()
+    # (the bottom box's lowest rows lie over the table plane nearer than the table's visible edge,
+    # outside its extent, so they are not foreground: F ≈ 0.89 with or without the rule)
+    assert _best_f(pred, s.labels, bottom)[1] > 0.85 and _best_f(pred, s.labels, inner)[1] > 0.95
+    kept = segment(s.frame(), border_cut=False)
+    assert int(kept.max()) == 4
+    assert all(_best_f(kept, s.labels, k)[1] > 0.85 for k in (top, left, bottom, inner))
+
+
+def test_table_above_a_larger_floor_is_the_support():
+    # The floor, 75 cm below the table and parallel to it, fills most of the view.
+    s = Scene()
+    table = np.zeros((H, W), bool)
+    table[30:150, 60:260] = True
+    s.depth = np.where(table, s.depth, _table_depth(H, W, s.intr, lift=-0.75))
+    a = s.add(60, 90, 120, 150, height=0.06)
+    b = s.add(70, 180, 135, 230, height=0.10)
+    f = s.frame()
+    xyz = f.point_cloud()
+    floor = fit_table_plane(xyz, valid_mask(xyz))  # the dominant plane is the floor ...
+    assert floor is not None and abs(float(np.nanmedian(floor.signed_distance(xyz)[table])) - 0.75) < 0.02
+    pred = segment(f)  # ... but the objects stand on the table
+    assert int(pred.max()) == 2
+    assert all(_best_f(pred, s.labels, k)[1] > 0.9 for k in (a, b))
+
+
 @pytest.mark.parametrize("noise_seed", [0, 1, 2])
 def test_robust_to_sensor_noise(noise_seed):
     s = Scene()
@@ -263,30 +347,52 @@ def test_speed_640x480():
 
 
 # --------------------------------------------------------------------------- real frames (evaluation only)
-def test_real_ycbv_frames_quality(ycbv_root):
+@pytest.fixture(scope="module")
+def ycbv_results(ycbv_root):
+    """[(name, predicted labels, GT labels, frame_metrics)] of the 15 real YCB-Video frames."""
     from rice_engine.data.loaders import load_dataset
 
     ds = load_dataset(ycbv_root, "ycbv")
     assert len(ds) == 15
-    per_video = defaultdict(list)
-    rows = []
+    out = []
     for sample in ds:
         pred = segment(sample.frame)
-        m = frame_metrics(pred, sample.labels)
+        out.append((sample.name, pred, sample.labels, frame_metrics(pred, sample.labels)))
+    return out
+
+
+def test_real_ycbv_frames_quality(ycbv_results):
+    per_video = defaultdict(list)
+    rows = []
+    for name, pred, labels, m in ycbv_results:
         rows.append(m)
-        per_video[sample.name.split("/")[0]].append((int(pred.max()), int(sample.labels.max())))
+        per_video[name.split("/")[0]].append((int(pred.max()), int(labels.max())))
     fn = float(np.mean([r["overlap_Fn"] for r in rows]))
     f75 = float(np.mean([r["F@.75"] for r in rows]))
     fn75 = float(np.mean([r["Fn@.75"] for r in rows]))
     summary = {v: {"pred": [p for p, _ in c], "gt": c[0][1]} for v, c in per_video.items()}
     print(f"\nYCB-Video: mean overlap_Fn {fn:.3f}, F@.75 {f75:.3f}, Fn@.75 {fn75:.3f}; objects {summary}")
-    # Measured with the defaults: overlap_Fn 0.385, F@.75 0.717, Fn@.75 0.346. Fn is held down by
-    # real but unlabelled things (keyboard, monitor, cables, a raised board edge) that the
-    # segmenter finds; F@.75 says how many labelled objects it gets right.
-    assert fn > 0.3
-    assert f75 >= 0.5  # at least half of the objects found with F ≥ 0.75, on average
+    # Measured with the defaults: overlap_Fn 0.605, F@.75 0.728, Fn@.75 0.545 (before the object
+    # rules of step 7 and the colour creases: 0.383, 0.717, 0.344). Fn is still held down by a
+    # mouse, a cable bundle and a pitcher whose inside and outside the rim's occlusion separates.
+    assert fn > 0.5
+    assert f75 >= 0.6  # most objects found with F ≥ 0.75, on average
     for v, c in per_video.items():  # never collapses a scene into fewer segments than half its objects
         assert all(p >= g / 2 for p, g in c), (v, c)
+
+
+def test_real_ycbv_frames_unlabelled_clutter_is_not_segmented(ycbv_results):
+    # Keyboards, a monitor, cables, a carpet and a raised board edge are background in the labels.
+    # The segmenter before step 7 found 2–6 of them per frame (63 in all) and scored Fn@.75 0.344;
+    # now 0–2 (a mouse and a cable bundle remain, 12 in all) and 0.545.
+    fn75 = float(np.mean([m["Fn@.75"] for _, _, _, m in ycbv_results]))
+    assert fn75 > 0.45, fn75
+    clutter = []
+    for name, pred, labels, _ in ycbv_results:
+        ids, counts = np.unique(pred[pred > 0], return_counts=True)
+        on_bg = np.array([(labels[pred == i] == 0).sum() for i in ids]) if len(ids) else np.zeros(0)
+        clutter.append(int((on_bg > 0.5 * counts).sum()))
+    assert max(clutter) <= 2 and sum(clutter) <= 20, clutter
 
 
 # --------------------------------------------------------------------------- command line
