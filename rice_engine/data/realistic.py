@@ -325,17 +325,11 @@ class _Builder:
         return body, obj, radius
 
     def clutter(self, tx: float, ty: float) -> tuple[list[SceneObject], np.ndarray]:
-        import pybullet as p
+        from .synth import drop_fence
 
         rng, pb, cfg = self.rng, self.pb, self.cfg
         side = float(rng.uniform(0.25, 0.6))
-        cx = float(rng.uniform(-(tx / 2 - side / 2 - 0.05), tx / 2 - side / 2 - 0.05)) if tx > side + 0.1 else 0.0
-        cy = float(rng.uniform(-(ty / 2 - side / 2 - 0.05), ty / 2 - side / 2 - 0.05)) if ty > side + 0.1 else 0.0
-        fence = []
-        for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            half = [0.01, side / 2 + 0.02, 0.5] if sx else [side / 2 + 0.02, 0.01, 0.5]
-            cs = pb.createCollisionShape(p.GEOM_BOX, halfExtents=half)
-            fence.append(pb.createMultiBody(0, cs, -1, [cx + sx * (side / 2 + 0.01), cy + sy * (side / 2 + 0.01), 0.5]))
+        cx, cy, fence = drop_fence(pb, rng, tx, ty, side)
         n = int(rng.integers(cfg.min_objects, cfg.max_objects + 1))
         n_far = int(rng.binomial(n, 0.15)) if n > 3 else 0  # objects spread over the rest of the table
         objects: list[SceneObject] = []

@@ -545,10 +545,23 @@ def _static_box(pb: Any, half: list[float], pos: list[float], colour: list[float
     return b
 
 
-def build_scene(pb: Any, cfg: SynthConfig, rng: np.random.Generator, texdir: Path) -> Scene:
-    """Room, table and settled clutter in the connected client ``pb``; table top at z = 0."""
+def drop_fence(pb, rng: np.random.Generator, tx: float, ty: float, side: float) -> tuple[float, float, list[int]]:
+    """Invisible walls around a ``side``-metre square at a random place on a tx × ty table, into
+    which objects are dropped: (centre x, centre y, the walls' body ids)."""
     import pybullet as p
 
+    cx = float(rng.uniform(-(tx / 2 - side / 2 - 0.05), tx / 2 - side / 2 - 0.05)) if tx > side + 0.1 else 0.0
+    cy = float(rng.uniform(-(ty / 2 - side / 2 - 0.05), ty / 2 - side / 2 - 0.05)) if ty > side + 0.1 else 0.0
+    fence = []
+    for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        half = [0.01, side / 2 + 0.02, 0.5] if sx else [side / 2 + 0.02, 0.01, 0.5]
+        cs = pb.createCollisionShape(p.GEOM_BOX, halfExtents=half)
+        fence.append(pb.createMultiBody(0, cs, -1, [cx + sx * (side / 2 + 0.01), cy + sy * (side / 2 + 0.01), 0.5]))
+    return cx, cy, fence
+
+
+def build_scene(pb: Any, cfg: SynthConfig, rng: np.random.Generator, texdir: Path) -> Scene:
+    """Room, table and settled clutter in the connected client ``pb``; table top at z = 0."""
     pb.resetSimulation()
     pb.setGravity(0, 0, -9.81)
     pb.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
@@ -584,13 +597,7 @@ def build_scene(pb: Any, cfg: SynthConfig, rng: np.random.Generator, texdir: Pat
 
     # clutter: drop objects one after another into a tight square with invisible walls
     side = float(rng.uniform(*cfg.drop_side))
-    cx = float(rng.uniform(-(tx / 2 - side / 2 - 0.05), tx / 2 - side / 2 - 0.05)) if tx > side + 0.1 else 0.0
-    cy = float(rng.uniform(-(ty / 2 - side / 2 - 0.05), ty / 2 - side / 2 - 0.05)) if ty > side + 0.1 else 0.0
-    fence = []
-    for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-        half = [0.01, side / 2 + 0.02, 0.5] if sx else [side / 2 + 0.02, 0.01, 0.5]
-        cs = pb.createCollisionShape(p.GEOM_BOX, halfExtents=half)
-        fence.append(pb.createMultiBody(0, cs, -1, [cx + sx * (side / 2 + 0.01), cy + sy * (side / 2 + 0.01), 0.5]))
+    cx, cy, fence = drop_fence(pb, rng, tx, ty, side)
     n = int(rng.integers(cfg.min_objects, cfg.max_objects + 1))
     n_tex = max(3, n // 3)
     tex_kinds = [_choose(rng, OBJECT_TEXTURE_WEIGHTS) for _ in range(n_tex)]

@@ -37,7 +37,6 @@ _OP_OF = dict(zip(PROPOSAL_KINDS, ("split", "merge", "delete", "add")))
 
 
 def _proposal_children(ctx, g, threshold: float) -> list[tuple[str, Any]]:
-    from ..ops.graph_ops import Proposals
 
     out = []
     for kind in PROPOSAL_KINDS:
@@ -46,8 +45,7 @@ def _proposal_children(ctx, g, threshold: float) -> list[tuple[str, Any]]:
             continue
         props = ctx.proposals(op, g, None)
         for i in np.flatnonzero(props.scores >= threshold):
-            one = Proposals(op, np.where(np.arange(len(props.scores)) == i, props.scores, 0.0), props.payloads)
-            child = ctx.make_child(g, one, np.random.default_rng(int(i)))
+            child = ctx.make_child(g, props.only(i), np.random.default_rng(int(i)))
             if child is not None:
                 out.append((kind, child))
     return out

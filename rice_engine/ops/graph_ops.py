@@ -37,6 +37,10 @@ class Proposals:
     def available(self, threshold: float) -> bool:
         return bool(self.scores.size) and bool((self.scores >= threshold).any())
 
+    def only(self, i: int) -> "Proposals":
+        """These proposals with every score but the ``i``-th set to 0 (a child of that one alone)."""
+        return Proposals(self.op, np.where(np.arange(len(self.scores)) == i, self.scores, 0.0), self.payloads)
+
 
 def _mask_seed(seed: int, key: bytes) -> np.random.Generator:
     return np.random.default_rng([seed & (2**63 - 1), int.from_bytes(key[:8], "little")])

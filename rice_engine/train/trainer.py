@@ -347,7 +347,7 @@ class Trainer:
         table-plane estimate."""
         import cv2
 
-        from ..ops.graph_ops import OpContext, Proposals
+        from ..ops.graph_ops import OpContext
         from ..refiner import Refiner
         from ..types import RefineParams
 
@@ -367,8 +367,7 @@ class Trainer:
             props = low.proposals(op, g, None)
             out: list[SegGraph] = []
             for i in self.rng.permutation(np.flatnonzero(props.scores >= 0.3))[:k]:
-                one = Proposals(op, np.where(np.arange(len(props.scores)) == i, props.scores, 0.0), props.payloads)
-                child = low.make_child(g, one, self.rng)
+                child = low.make_child(g, props.only(i), self.rng)
                 if child is not None:
                     out.append(child)
             child = infer.make_child(g, props, self.rng) if props.available(0.5) else None
