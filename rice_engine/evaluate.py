@@ -248,7 +248,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, default=None, metavar="OUT.json", help="also write per-frame and mean metrics")
     g = p.add_argument_group("experiments (instead of PRED_DIR GT_DIR): the paper's experiments on a labelled dataset")
     g.add_argument("--experiment", default=None, metavar="NAMES",
-                   help="comma-separated subset of sota,ablation,ranking,ops,figures,prefers-truth,cut-depth, or 'all'")
+                   help="comma-separated subset of sota,ablation,ranking,ops,figures,prefers-truth,cut-depth,uncertainty, or 'all'")
     g.add_argument("--data", default=None, help="labelled frames (our format, ycbv, ocid, osd)")
     g.add_argument("--format", default="auto", help="dataset format of --data (default: auto)")
     g.add_argument("--methods", default="uoisnet3d,ucn,maskrcnn,pointgroup,classical",

@@ -73,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
         from .viz import refinement_figure, save_rgb
 
         gt = io.read_labels(args.gt) if args.gt else None
-        save_rgb(out / "overlay.png", refinement_figure(rgb, initial, res.labels, res.uncertainty, gt))
+        save_rgb(out / "overlay.png", refinement_figure(rgb, initial, res.labels, res.uncertainty, gt,
+                                               contour_mean=res.contour_mean, uncertain_ids=[o.id for o in res.objects if o.uncertain]))
     s = res.stats
     print(f"{len(res.objects)} objects (initial {len(set(initial.ravel()) - {0})}), score {res.score:.3f}, "
           f"{s.graphs} graphs, {s.accepted} accepted / {s.rejected} rejected, "

@@ -27,7 +27,7 @@ from .ops.graph_ops import OpContext
 from .tree import build_tree
 from .types import (Frame, InputError, MissedRegion, ObjectInfo, RefineParams, RefineResult, ScoredObject, ScoreResult,
                     validate_labels)
-from .uncertainty import contour_statistics, object_confidence
+from .uncertainty import contour_statistics, object_confidence, score_weights, weighed_graphs
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +61,13 @@ class Refiner:
         self.default_add_margin = self.meta.get("add_margin")  # None: the margin
         # the smallest surface step (m) along a split's cut: calibrated per checkpoint; 0 = no check
         self.default_min_cut_step = float(self.meta.get("min_cut_step", 0.0))
+        # how the tree becomes uncertainty: "leaves" (the paper: contours over the leaves) or
+        # "scored" (every graph SGS-Net weighed, softmax(score / temperature)); an object is on
+        # the "look here" list when its confidence is below ``uncertain_below`` (model card)
+        unc = dict(self.meta.get("uncertainty") or {})
+        self.uncertainty_estimator = str(unc.get("estimator", "leaves"))
+        self.uncertainty_temperature = float(unc.get("temperature", 0.03))
+        self.uncertain_below = float(unc.get("uncertain_below", 0.5))
 
     @property
     def device(self) -> str:
@@ -91,6 +98,13 @@ class Refiner:
             nets, meta = RiceNets(NetConfig()), {}
             version = "random-init"
         return cls(nets, dev, version, meta)
+
+    def _uncertainty_graphs(self, tree) -> tuple[list, Optional[np.ndarray]]:
+        """The graphs (and weights) the uncertainty map and object confidences are taken over."""
+        if self.uncertainty_estimator == "scored":
+            graphs, scores = weighed_graphs(tree)
+            return graphs, score_weights(scores, self.uncertainty_temperature)
+        return [tree.nodes[i].graph for i in tree.leaves()], None
 
     # ------------------------------------------------------------------ refine
     def refine(self, frame: Frame, initial_labels: np.ndarray, foreground: Optional[np.ndarray] = None,
@@ -143,14 +157,16 @@ class Refiner:
 
         t = time.perf_counter()
         best = tree.nodes[tree.best(params.use_sgs)]
-        leaves = [tree.nodes[i].graph for i in tree.leaves()]
-        contour_mean, uncertainty = contour_statistics(leaves)
+        graphs, weights = self._uncertainty_graphs(tree)
+        contour_mean, uncertainty = contour_statistics(graphs, weights)
         labels = np.zeros(hw, dtype=np.uint16)
         objects: list[ObjectInfo] = []
         for i, m in enumerate(best.graph.masks, start=1):
             m.paint(labels, i)
             y0, x0, y1, x1 = m.box
-            objects.append(ObjectInfo(i, m.area, (x0, y0, x1, y1), object_confidence(m, leaves), m.origin))
+            conf = object_confidence(m, graphs, weights=weights)
+            objects.append(ObjectInfo(i, m.area, (x0, y0, x1, y1), conf, m.origin,
+                                      uncertain=conf < self.uncertain_below))
         timings["uncertainty"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
         if tree.partial:

@@ -43,6 +43,9 @@ class SampleTree:
     nodes: list[TreeNode]
     stats: TreeStats
     partial: bool = False
+    # children SGS-Net scored and turned down (not part of the tree; their parent is set, they
+    # are nobody's child): the alternatives the search weighed, used by the uncertainty estimates
+    rejected: list[TreeNode] = field(default_factory=list)
 
     def leaves(self) -> list[int]:
         return [i for i, n in enumerate(self.nodes) if not n.children]
@@ -184,6 +187,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
                 if use_sgs and not s > leaf.score + (add_margin if op == "add" else margin):
                     stats.rejected += 1
                     rejected.add(child.keyset)
+                    tree.rejected.append(TreeNode(child, s, leaf_id, op, leaf.depth + 1))
                     continue
                 if total_nodes + child.num_nodes > p.max_nodes or total_edges + child.num_edges > p.max_edges:
                     stop = True

@@ -202,6 +202,9 @@ class RefineParams:
     # apart (metres: a depth step or a crease; a printed edge has none); None: the checkpoint's
     # calibrated value (0 = no check, for checkpoints that carry none)
     min_cut_step: Optional[float] = None
+    # alternative cuts kept per mask (1: SplitNet's best cut only, the paper); with more, each
+    # split child draws one of the mask's cuts, so leaves can disagree about how to cut it
+    split_pool: int = 1
 
     def __post_init__(self) -> None:
         self.validate()
@@ -222,6 +225,7 @@ class RefineParams:
         _int("max_edges", 0, 10**8)
         _int("seed", 0, 2**63 - 1)
         _int("min_size", 1, 10**7)
+        _int("split_pool", 1, 5)
         def _num(name: str, lo: float, hi: float, unit: str = "") -> None:  # optional number in [lo, hi]
             v = getattr(self, name)
             if v is None:
@@ -290,11 +294,15 @@ class ObjectInfo:
     id: int
     area: int
     bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive)
-    confidence: float  # fraction of tree leaves in which this mask appears (IoU ≥ 0.9)
+    # (weighted) share of the graphs the uncertainty is taken over that hold this mask (IoU ≥ 0.9):
+    # the tree's leaves (paper) or every graph SGS-Net weighed (see Refiner._uncertainty_graphs)
+    confidence: float
     op: str  # "initial", "split", "merge", "add"
+    uncertain: bool = False  # on the "look here" list: confidence below the checkpoint's threshold
 
     def to_dict(self) -> dict[str, Any]:
-        return {"id": self.id, "area": self.area, "bbox": list(self.bbox), "confidence": self.confidence, "op": self.op}
+        return {"id": self.id, "area": self.area, "bbox": list(self.bbox), "confidence": self.confidence,
+                "op": self.op, "uncertain": self.uncertain}
 
 
 @dataclass

@@ -52,12 +52,28 @@ def contour_statistics(graphs: Sequence[SegGraph], weights: Optional[Sequence[fl
     return mean.astype(np.float32), np.sqrt(var).astype(np.float32)
 
 
-def object_confidence(mask: Mask, leaves: Sequence[SegGraph], iou: float = 0.9) -> float:
-    """Fraction of leaves containing a mask with IoU ≥ ``iou`` with ``mask``."""
+def object_confidence(mask: Mask, leaves: Sequence[SegGraph], iou: float = 0.9,
+                      weights: Optional[Sequence[float]] = None) -> float:
+    """(Weighted) fraction of the graphs containing a mask with IoU ≥ ``iou`` with ``mask``."""
     if not leaves:
         return 1.0
-    hits = 0
-    for g in leaves:
-        if mask.key in g.keyset or any(mask.iou(m) >= iou for m in g.masks):
-            hits += 1
-    return hits / len(leaves)
+    w = np.ones(len(leaves)) if weights is None else np.clip(np.asarray(weights, dtype=np.float64), 0, None)
+    if w.sum() <= 0:
+        w = np.ones(len(leaves))
+    hit = np.array([mask.key in g.keyset or any(mask.iou(m) >= iou for m in g.masks) for g in leaves], float)
+    return float((w * hit).sum() / w.sum())
+
+
+def score_weights(scores: Sequence[float], temperature: float) -> np.ndarray:
+    """Softmax weights exp((s − max s) / T) of SGS-Net scores: a posterior over the graphs the
+    search weighed (T → 0: the best graph alone; large T: all alike)."""
+    s = np.asarray(scores, dtype=np.float64)
+    if temperature <= 0:
+        return (s >= s.max()).astype(np.float64)
+    return np.exp((s - s.max()) / temperature)
+
+
+def weighed_graphs(tree) -> tuple[list[SegGraph], list[float]]:
+    """Every graph SGS-Net scored in a sample tree: its nodes and the children it turned down."""
+    nodes = list(tree.nodes) + list(getattr(tree, "rejected", []))
+    return [n.graph for n in nodes], [float(n.score) for n in nodes]

@@ -72,11 +72,40 @@ def panels(images: Sequence[np.ndarray], titles: Sequence[str], width: Optional[
     return np.hstack(row)
 
 
+def uncertainty_view(rgb: np.ndarray, refined: np.ndarray, uncertainty: np.ndarray,
+                     contour_mean: Optional[np.ndarray] = None, uncertain_ids: Sequence[int] = ()) -> np.ndarray:
+    """What a person reads at a glance: the image dimmed, the mean contour in thin white, contour
+    uncertainty in heat colours on top (dark = certain), and the objects on the "look here" list
+    outlined in thick cyan with a question mark."""
+    grey = cv2.cvtColor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+    out = (grey * 0.45).astype(np.uint8)
+    if contour_mean is not None:
+        thin = cv2.morphologyEx((contour_mean >= 0.5).astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        out[thin] = (200, 200, 200)
+    v = np.clip(uncertainty, 0, 1)
+    hot = v > 0.02
+    if hot.any():
+        heat = cv2.cvtColor(cv2.applyColorMap((55 + v * 200).astype(np.uint8), cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+        out[hot] = heat[hot]
+    for i in uncertain_ids:
+        m = (refined == i).astype(np.uint8)
+        if not m.any():
+            continue
+        cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, cs, -1, (0, 230, 255), 3, cv2.LINE_AA)
+        ys, xs = np.nonzero(m)
+        cv2.putText(out, "?", (int(xs.mean()) - 8, int(ys.mean()) + 10), cv2.FONT_HERSHEY_SIMPLEX, 1.0,
+                    (0, 230, 255), 2, cv2.LINE_AA)
+    return out
+
+
 def refinement_figure(rgb: np.ndarray, initial: np.ndarray, refined: np.ndarray, uncertainty: np.ndarray,
-                      gt: Optional[np.ndarray] = None, width: int = 320) -> np.ndarray:
-    imgs = [overlay(rgb, initial), overlay(rgb, refined), heatmap(uncertainty, rgb)]
+                      gt: Optional[np.ndarray] = None, width: int = 320, contour_mean: Optional[np.ndarray] = None,
+                      uncertain_ids: Sequence[int] = ()) -> np.ndarray:
+    imgs = [overlay(rgb, initial), overlay(rgb, refined),
+            uncertainty_view(rgb, refined, uncertainty, contour_mean, uncertain_ids)]
     titles = [f"initial ({len(np.unique(initial)) - 1})", f"refined ({len(np.unique(refined)) - 1})",
-              "contour uncertainty"]
+              f"uncertainty ({len(uncertain_ids)} to look at)"]
     if gt is not None:
         imgs.append(overlay(rgb, gt))
         titles.append(f"ground truth ({len(np.unique(gt)) - 1})")

@@ -360,16 +360,18 @@ def test_budget_stops_the_search(refiner, scene, growing_tree):
     assert len(tree.nodes) <= 3
 
 
-def test_cache_on_and_off_give_identical_results(refiner, scene, growing_tree):
+@pytest.mark.parametrize("pool", [1, 3])
+def test_cache_on_and_off_give_identical_results(refiner, scene, growing_tree, pool):
     frame, gt = scene
     merged = gt.copy()
     merged[merged == 2] = 1
     for seed in range(10):  # the first seed whose tree grows, so accepted children are compared
-        first = refiner.refine(frame, merged, params=RefineParams(seed=seed, threshold=0.0, **SMALL))
+        first = refiner.refine(frame, merged, params=RefineParams(seed=seed, threshold=0.0, split_pool=pool, **SMALL))
         if first.stats.accepted >= 2:
             break
     assert first.stats.accepted >= 2
-    out = [first, refiner.refine(frame, merged, params=RefineParams(seed=seed, threshold=0.0, cache=False, **SMALL))]
+    out = [first, refiner.refine(frame, merged, params=RefineParams(seed=seed, threshold=0.0, cache=False,
+                                                                    split_pool=pool, **SMALL))]
     assert np.array_equal(out[0].labels, out[1].labels)
     assert np.array_equal(out[0].uncertainty, out[1].uncertainty)
     assert out[0].score == out[1].score

@@ -13,7 +13,7 @@ from rice_engine.ops.add import add_candidates
 from rice_engine.ops.merge import (mask_boundary, merge_score, neighbour_pairs, shared_boundary,
                                    touching_pairs)
 from rice_engine.ops.select import draw_perturbations, draw_valid_perturbations
-from rice_engine.ops.split import cut_mask, end_point_weights, sample_split
+from rice_engine.ops.split import cut_mask, end_point_weights, sample_split, sample_splits
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -116,6 +116,28 @@ def test_sample_split_is_reproducible():
     assert p1.score == p2.score
     np.testing.assert_array_equal(p1.labels, p2.labels)
     np.testing.assert_array_equal(p1.path, p2.path)
+
+
+def test_sample_splits_pool_starts_with_the_best_cut_and_offers_other_cuts():
+    # three stacked bars: two seams, so attempts find different cuts of one mask
+    mask = rect((64, 64), 8, 56, 8, 56)
+    prob = np.zeros((64, 64), np.float32)
+    prob[23:25, 8:56] = 0.9
+    prob[39:41, 8:56] = 0.8
+    for seed in range(5):
+        best = sample_split(mask, prob, np.random.default_rng(seed))
+        pool = sample_splits(mask, prob, np.random.default_rng(seed), pool=3, tries=8)
+        single = sample_splits(mask, prob, np.random.default_rng(seed), pool=1)
+        assert best is not None and len(single) == 1
+        np.testing.assert_array_equal(single[0].labels, best.labels)
+        assert pool[0].score >= best.score  # more tries can only find a better best
+        assert [p.score for p in pool] == sorted((p.score for p in pool), reverse=True)
+        for i in range(len(pool)):  # every cut in the pool is a different set of pieces
+            for j in range(i):
+                assert not np.array_equal(pool[i].labels, pool[j].labels)
+    same_tries = sample_splits(mask, prob, np.random.default_rng(3), pool=3)
+    np.testing.assert_array_equal(same_tries[0].labels, sample_split(mask, prob, np.random.default_rng(3)).labels)
+    assert max(len(sample_splits(mask, prob, np.random.default_rng(s), pool=3, tries=8)) for s in range(5)) >= 2
 
 
 def test_sample_split_none_without_boundary():

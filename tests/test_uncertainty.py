@@ -39,3 +39,56 @@ def test_contour_statistics_mean_and_std_over_leaves():
     # weighted: all weight on the first leaf → its contours, certain
     mean_w, std_w = contour_statistics([ga, gb], weights=[1.0, 0.0])
     assert np.array_equal(mean_w > 0.5, ca) and not std_w.any()
+
+
+# -- the uncertainty experiment's checks against the truth (rice_engine.experiments.uncertainty) --
+
+def _square_pair() -> tuple[np.ndarray, np.ndarray]:
+    gt = np.zeros((60, 60), np.int32)
+    gt[10:50, 10:30] = 1
+    gt[10:50, 30:50] = 2
+    merged = (gt > 0).astype(np.int32)  # the refined result misses the boundary between them
+    return gt, merged
+
+
+def test_boundary_error_pixels_find_the_missed_boundary_and_keep_the_shared_one():
+    from rice_engine.experiments.uncertainty import boundary_error_pixels
+
+    gt, merged = _square_pair()
+    pos, neg = boundary_error_pixels(merged, gt)
+    assert pos[25, 29] and pos[25, 30]  # the missed boundary between the two objects
+    assert not pos[10, 12] and neg[10, 12]  # the outline both have
+    assert not (pos & neg).any()
+    pos2, neg2 = boundary_error_pixels(gt, gt)
+    assert not pos2.any() and neg2.any()
+
+
+def test_object_rightness_uses_iou_075():
+    from rice_engine.experiments.uncertainty import object_rightness
+
+    gt, merged = _square_pair()
+    right = object_rightness(SegGraph.from_labels(gt, 1, 10).masks, gt)
+    assert right == [True, True]
+    assert object_rightness(SegGraph.from_labels(merged, 1, 10).masks, gt) == [False]  # IoU 0.5
+
+
+def test_score_weights_and_weighted_confidence():
+    from rice_engine.uncertainty import object_confidence, score_weights
+
+    w = score_weights([0.5, 0.4, 0.5], 0.1)
+    assert np.allclose(w, [1.0, np.exp(-1.0), 1.0])
+    assert np.allclose(score_weights([0.2, 0.3], 0.0), [0.0, 1.0])
+    gt, merged = _square_pair()
+    g_split, g_merged = SegGraph.from_labels(gt, 1, 10), SegGraph.from_labels(merged, 1, 10)
+    m = g_merged.masks[0]
+    assert object_confidence(m, [g_merged, g_split]) == 0.5
+    assert np.isclose(object_confidence(m, [g_merged, g_split], weights=[3.0, 1.0]), 0.75)
+
+
+def test_reliability_bins_and_ece():
+    from rice_engine.experiments.uncertainty import reliability
+
+    r = reliability([0.95, 0.95, 0.15, 0.15], [True, True, False, True])
+    bins = {round(b["bin"][0], 1): b for b in r["bins"]}
+    assert bins[0.9]["right"] == 1.0 and bins[0.1]["right"] == 0.5
+    assert np.isclose(r["ece"], 0.5 * 0.05 + 0.5 * 0.35)

@@ -26,7 +26,7 @@ from tqdm import tqdm
 from ..metrics import METRIC_KEYS, frame_metrics, graph_score_target, mean_metrics
 from ..types import Frame, RefineParams
 
-EXPERIMENTS = ("sota", "ablation", "ranking", "ops", "figures", "prefers-truth", "cut-depth")
+EXPERIMENTS = ("sota", "ablation", "ranking", "ops", "figures", "prefers-truth", "cut-depth", "uncertainty")
 DEFAULT_METHODS = ("uoisnet3d", "ucn", "maskrcnn", "pointgroup", "classical")
 TABLE_KEYS = ("overlap_Pn", "overlap_Rn", "overlap_Fn", "boundary_Pn", "boundary_Rn", "boundary_Fn", "F@.75", "Fn@.75")
 
@@ -212,7 +212,8 @@ def make_figures(refiner, frames, out_dir: Path, method: str = "classical", n: i
     for k, (name, frame, gt) in enumerate(picks):
         init = initial_segmentation(method, frame, gt, k)
         res = refiner.refine(frame, init, params=params, keep_tree=True)
-        rows.append(refinement_figure(frame.rgb, init, res.labels, res.uncertainty, gt, width=300))
+        rows.append(refinement_figure(frame.rgb, init, res.labels, res.uncertainty, gt, width=300,
+                                         contour_mean=res.contour_mean, uncertain_ids=[o.id for o in res.objects if o.uncertain]))
         a, b = frame_metrics(init, gt), frame_metrics(res.labels, gt)
         info.append({"frame": name, "initial_Fn@.75": a["Fn@.75"], "rice_Fn@.75": b["Fn@.75"]})
         trees.append((len(res.tree.nodes), -k, frame, res.tree, gt, name))
@@ -272,6 +273,10 @@ def markdown(results: dict[str, Any]) -> str:
                 cells.append(f"{_pct(r['F@.75']['mean'])} / {_pct(r['Fn@.75']['mean'])}")
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
         lines.append("")
+    if "uncertainty" in results:
+        from .uncertainty import markdown_uncertainty
+
+        lines += markdown_uncertainty(results["uncertainty"])
     if "prefers-truth" in results:
         from .judgement import markdown_prefers_truth
 
@@ -311,6 +316,14 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
         from .judgement import run_prefers_truth
 
         out["prefers-truth"] = run_prefers_truth(refiner, frames, params, foreground=foreground)
+    if "uncertainty" in names:
+        from .uncertainty import reliability_figure, run_uncertainty
+
+        unc_methods = [m for m in methods if m not in ("truth", "classical")] or list(methods)
+        out["uncertainty"] = run_uncertainty(refiner, frames, unc_methods, params, foreground=foreground)
+        if figures_dir:
+            out["uncertainty"]["figure"] = str(reliability_figure(out["uncertainty"],
+                                                                  Path(figures_dir) / "uncertainty_reliability.png"))
     if "cut-depth" in names:
         from .judgement import run_cut_depth
 

@@ -22,7 +22,7 @@ from ..types import RefineParams
 from .add import add_candidates
 from .merge import merge_score
 from .select import draw_valid_perturbations
-from .split import sample_split
+from .split import sample_splits
 
 if TYPE_CHECKING:
     from ..encoding import Item
@@ -33,13 +33,16 @@ class Proposals:
     op: str
     scores: np.ndarray  # float[n]
     payloads: list[Any] = field(default_factory=list)
+    # split only: per mask, further cuts besides ``payloads[i]`` (RefineParams.split_pool > 1)
+    alternatives: list[list[Any]] = field(default_factory=list)
 
     def available(self, threshold: float) -> bool:
         return bool(self.scores.size) and bool((self.scores >= threshold).any())
 
     def only(self, i: int) -> "Proposals":
         """These proposals with every score but the ``i``-th set to 0 (a child of that one alone)."""
-        return Proposals(self.op, np.where(np.arange(len(self.scores)) == i, self.scores, 0.0), self.payloads)
+        return Proposals(self.op, np.where(np.arange(len(self.scores)) == i, self.scores, 0.0), self.payloads,
+                         self.alternatives)
 
 
 def _mask_seed(seed: int, key: bytes) -> np.random.Generator:
@@ -89,7 +92,8 @@ class OpContext:
             params = dataclasses.replace(params, threshold=0.7)
         self.params = params
         self.foreground = foreground
-        self.split_cache: dict[bytes, Optional[tuple[float, list[Mask]]]] = {}
+        # mask key → (score of the best cut, its pieces, the pieces of alternative cuts) or None
+        self.split_cache: dict[bytes, Optional[tuple[float, list[Mask], list[list[Mask]]]]] = {}
         self.add_cache: dict[bytes, tuple[list[Mask], SegGraph]] = {}
         self.delete_calls = 0
 
@@ -100,25 +104,30 @@ class OpContext:
         store = enc.ensure(items, scope)
         scores = np.zeros(len(g.masks))
         payloads: list[Any] = [None] * len(g.masks)
+        alternatives: list[list[Any]] = [[] for _ in g.masks]
         for i, (m, it) in enumerate(zip(g.masks, items)):
             if enc.cache_enabled and m.key in self.split_cache:
                 cached = self.split_cache[m.key]
             else:
                 e = store[it.key]
                 t = time.perf_counter()
-                prop = sample_split(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key))
-                pieces = upsample_pieces(prop.cut_labels, it.box, m, self.params.min_size) if prop is not None else None
-                if pieces and self.params.min_cut_step:
-                    step = self.cut_step(m, pieces)
-                    if step is not None and step < self.params.min_cut_step:
-                        pieces = None  # one smooth surface across the cut: a printed edge, not two objects
+                cuts = []  # (score, pieces) of every cut that passes the checks, best first
+                for prop in sample_splits(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key),
+                                          pool=self.params.split_pool):
+                    pieces = upsample_pieces(prop.cut_labels, it.box, m, self.params.min_size)
+                    if pieces and self.params.min_cut_step:
+                        step = self.cut_step(m, pieces)
+                        if step is not None and step < self.params.min_cut_step:
+                            pieces = None  # one smooth surface across the cut: a printed edge, not two objects
+                    if pieces:
+                        cuts.append((prop.score, pieces))
                 enc.add_time("split_sampling", time.perf_counter() - t)
-                cached = (prop.score, pieces) if pieces else None
+                cached = (cuts[0][0], cuts[0][1], [c for _, c in cuts[1:]]) if cuts else None
                 if enc.cache_enabled:
                     self.split_cache[m.key] = cached
             if cached is not None:
-                scores[i], payloads[i] = cached
-        return Proposals("split", scores, payloads)
+                scores[i], payloads[i], alternatives[i] = cached
+        return Proposals("split", scores, payloads, alternatives)
 
     def cut_step(self, m: Mask, pieces: list[Mask], band: int = 6) -> Optional[float]:
         """``geometry.cut_discontinuity`` between the two largest pieces of a split of ``m``."""
@@ -238,7 +247,12 @@ class OpContext:
         if props.op == "split":
             out: list[Mask] = []
             for idx, m in enumerate(g.masks):
-                out.extend(props.payloads[idx] if idx in chosen else [m])
+                if idx not in chosen:
+                    out.append(m)
+                    continue
+                alts = props.alternatives[idx] if props.alternatives else []
+                pick = int(rng.integers(len(alts) + 1)) if alts else 0  # no draw with one cut: the paper's tree
+                out.extend(props.payloads[idx] if pick == 0 else alts[pick - 1])
             return g.replace(out)
         if props.op == "delete":
             return g.replace(m for idx, m in enumerate(g.masks) if idx not in chosen)

@@ -174,25 +174,36 @@ def sample_split(mask: np.ndarray, prob: np.ndarray, rng: np.random.Generator, *
     all-zero contour probabilities, or no attempt leaving ≥ 2 pieces of > min_piece px.
     Uses ``rng`` for two draws per attempt (start, end). See the module docstring for details.
     """
+    out = sample_splits(mask, prob, rng, pool=1, boundary_threshold=boundary_threshold, sigma=sigma,
+                        tries=tries, min_piece=min_piece)
+    return out[0] if out else None
+
+
+def sample_splits(mask: np.ndarray, prob: np.ndarray, rng: np.random.Generator, *, pool: int = 1,
+                  boundary_threshold: float = 0.3, sigma: float = 1.0, tries: int = 5,
+                  min_piece: int = 5) -> list[SplitProposal]:
+    """Up to ``pool`` valid splits with different cuts from the same ``tries`` attempts, best
+    (highest score) first; the first is ``sample_split``'s answer (same draws, same order, ties
+    to the earlier attempt). ``pool`` > 1 gives the sample tree alternative cuts of one mask."""
     mask = np.asarray(mask, dtype=bool)
     prob = np.asarray(prob, dtype=np.float32)
     if mask.shape != prob.shape or mask.ndim != 2:
         raise ValueError(f"mask {mask.shape} and prob {prob.shape} must be the same 2-D shape")
     if int(mask.sum()) < 2 * (min_piece + 1):
-        return None
+        return []
     contour = _largest_contour(mask.astype(np.uint8))
     if contour is None or len(contour) < 4:
-        return None
+        return []
     cp = contour_probabilities(mask, prob, contour, boundary_threshold=boundary_threshold, sigma=sigma)
     total = cp.sum()
     if not np.isfinite(total) or total <= 0:
-        return None
+        return []
     start_p = cp / total
     cost = path_cost(mask, prob)
     mcp = MCP_Geometric(cost, fully_connected=True)
     P = len(contour)
 
-    best: Optional[SplitProposal] = None
+    found: list[SplitProposal] = []
     for _ in range(tries):
         s = int(rng.choice(P, p=start_p))
         w = cp * end_point_weights(P, s)
@@ -206,10 +217,20 @@ def sample_split(mask: np.ndarray, prob: np.ndarray, rng: np.random.Generator, *
         path = np.asarray(mcp.traceback(end), dtype=np.intp)
         inner = path[1:-1] if len(path) > 2 else path
         score = float(prob[inner[:, 0], inner[:, 1]].mean())
-        if best is not None and score <= best.score:
-            continue
+        if pool == 1 and found and score <= found[0].score:
+            continue  # only the best is wanted: no need to cut
         labels = cut_mask(mask, path, min_piece=min_piece)
         if labels is None:
             continue
-        best = SplitProposal(labels=labels, score=score, path=path)
-    return best
+        prop = SplitProposal(labels=labels, score=score, path=path)
+        if pool == 1:
+            found = [prop]
+            continue
+        same = [k for k, f in enumerate(found) if np.array_equal(labels, f.labels)]
+        if same:  # the same pieces by another path: keep the better-scoring one
+            if score > found[same[0]].score:
+                found[same[0]] = prop
+            continue
+        found.append(prop)
+    found.sort(key=lambda p: -p.score)  # stable: ties keep the earlier attempt first
+    return found[:pool]
