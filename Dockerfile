@@ -5,8 +5,9 @@
 # A plain `docker build .` builds the last stage, `gpu`.
 #
 # Install recipe = the Makefile's (no second recipe): the pinned torch first, then the
-# package with pip, so that its `torch>=2.1,<3` requirement installs nothing more. The
-# image installs `.` (not editable, no dev extras): the shipped weights in
+# client (clients/python: the package requires rice-client) and the package with pip, so
+# that its `torch>=2.1,<3` requirement installs nothing more. The image installs `.` and
+# the client (not editable, no dev extras): the shipped weights in
 # rice_engine/weights/ are package data and land in site-packages, i.e. baked in.
 # Nothing is downloaded at run time. The containers are configured only by RICE_*
 # variables (service/config.py); tests/test_deploy.py checks all of this and lints
@@ -43,6 +44,9 @@ RUN python -m venv /opt/venv \
  && pip install --no-cache-dir --upgrade pip \
  && pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "${TORCH_PIN}"
 WORKDIR /src
+# the light client first: the package requires rice-client (and imports its generated protobuf code)
+COPY clients/python ./clients/python
+RUN pip install --no-cache-dir ./clients/python
 COPY pyproject.toml README.md ./
 COPY rice_engine ./rice_engine
 COPY service ./service
@@ -87,6 +91,9 @@ RUN python3 -m venv /opt/venv \
  && pip install --no-cache-dir --upgrade pip \
  && pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "${TORCH_PIN}"
 WORKDIR /src
+# the light client first: the package requires rice-client (and imports its generated protobuf code)
+COPY clients/python ./clients/python
+RUN pip install --no-cache-dir ./clients/python
 COPY pyproject.toml README.md ./
 COPY rice_engine ./rice_engine
 COPY service ./service

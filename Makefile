@@ -10,10 +10,12 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install test test-all serve protos clean
 
-$(STAMP): pyproject.toml
+# The light client (clients/python, import rice_client) goes in first: the package requires rice-client.
+$(STAMP): pyproject.toml clients/python/pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q $(TORCH_PIN)
+	$(PIP) install -q -e ./clients/python
 	$(PIP) install -q -e '.[dev]'
 	touch $(STAMP)
 
@@ -33,3 +35,47 @@ protos: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info
+
+# --- system packages for the browser tests (/ui, /docs) and the C++ client (examples/cpp) --------------
+# Debian's packages, installed as root (or through sudo) only when dpkg does not list them all already;
+# the package lists are refreshed only when an install from the present ones fails. SYSTEM_DEPS=0 skips
+# this (the tests that need them then skip).
+BROWSER_DEBS := chromium chromium-driver
+CPP_DEBS := cmake g++ make pkg-config libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc \
+	nlohmann-json3-dev
+SYSTEM_DEPS ?= 1
+APT := DEBIAN_FRONTEND=noninteractive apt-get -y -qq -o Dpkg::Use-Pty=0 -o Dpkg::Options::=--force-unsafe-io
+CPP_BUILD ?= build/cpp
+
+define apt_install
+	@missing=$$(for p in $(1); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q ' installed$$' || echo $$p; done); \
+	missing=$$(echo $$missing); \
+	if [ "$(SYSTEM_DEPS)" = 0 ] || [ -z "$$missing" ]; then exit 0; fi; \
+	if ! command -v apt-get >/dev/null; then echo "$@: no apt-get; install $$missing yourself (their tests skip)"; exit 0; fi; \
+	if [ "$$(id -u)" = 0 ]; then sudo=; elif command -v sudo >/dev/null; then sudo="sudo -n"; \
+	else echo "$@: not root and no sudo; install $$missing as root (their tests skip)"; exit 0; fi; \
+	echo "$@: apt-get install $$missing"; start=$$(date +%s); \
+	$$sudo env $(APT) install --no-install-recommends $$missing >/dev/null 2>&1 || \
+	  { $$sudo env $(APT) update >/dev/null && $$sudo env $(APT) install --no-install-recommends $$missing >/dev/null; } && \
+	echo "$@: installed in $$(( $$(date +%s) - start )) s"
+endef
+
+.PHONY: system-deps browser-deps cpp-deps cpp-client viewer-screenshot
+
+system-deps:  ## both sets below, with one apt-get run
+	$(call apt_install,$(BROWSER_DEBS) $(CPP_DEBS))
+
+browser-deps:  ## chromium + chromedriver for tests/test_ui_browser.py
+	$(call apt_install,$(BROWSER_DEBS))
+
+cpp-deps:  ## CMake, g++, gRPC C++ and protobuf for examples/cpp
+	$(call apt_install,$(CPP_DEBS))
+
+test test-all: system-deps
+
+cpp-client: cpp-deps  ## build examples/cpp into $(CPP_BUILD)/rice_client
+	cmake -S examples/cpp -B $(CPP_BUILD) -DCMAKE_BUILD_TYPE=Release
+	cmake --build $(CPP_BUILD) --parallel
+
+viewer-screenshot: $(STAMP) browser-deps  ## docs/viewer.png: the viewer after refining the demo frame
+	RICE_UI_SCREENSHOT=docs/viewer.png $(PY) -m pytest -q tests/test_ui_browser.py -k refines_the_demo_frame

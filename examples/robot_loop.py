@@ -8,6 +8,9 @@ slow refinement comes back *partial* instead of stalling the loop; a frame the
 service refuses (overloaded, draining) is skipped, and the stream is reopened
 after the retry hint if the connection itself fails.
 
+It needs only the light client (``pip install ./clients/python``: numpy, grpcio, protobuf,
+httpx, Pillow; no torch, no server code):
+
     python examples/robot_loop.py --target 127.0.0.1:50051 --frames 20 --hz 2
     python examples/robot_loop.py --target 127.0.0.1:50051 path/to/frame_dir ...
 """
@@ -15,29 +18,50 @@ after the retry hint if the connection itself fails.
 from __future__ import annotations
 
 import argparse
+import json
 import queue
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Iterator, Optional
 
-from service.client import GrpcClient, RiceError
+import numpy as np
+
+from rice_client import GrpcClient, RiceError
+
+
+def synthetic_frame(i: int, height: int = 120, width: int = 160) -> dict:
+    """A tilted table with 3-6 boxes on it, and an initial segmentation that splits the first box in two."""
+    rng = np.random.default_rng(i)
+    ys, xs = np.mgrid[0:height, 0:width]
+    depth = (0.9 + 0.4 * (height - ys) / height).astype(np.float32)  # metres; farther at the top
+    rgb = np.empty((height, width, 3), np.uint8)
+    rgb[:] = (150, 130, 110)
+    initial = np.zeros((height, width), np.uint16)
+    for k in range(3 + i % 4):
+        y0, x0 = (k // 3) * height // 2 + 8, (k % 3) * width // 3 + 6
+        box = (slice(y0, y0 + height // 2 - 16), slice(x0, x0 + width // 3 - 12))
+        depth[box] -= rng.uniform(0.05, 0.15)
+        rgb[box] = rng.integers(30, 230, size=3)
+        initial[box] = k + 1
+    initial[(initial == 1) & (xs % (width // 3) > width // 6)] = 99  # one box over-segmented
+    return dict(rgb=rgb, depth=depth, initial=initial, intrinsics=(0.9 * width, 0.9 * width, width / 2, height / 2))
+
+
+def frame_files(folder: str) -> dict:
+    """A frame folder (rgb.png, depth.png, initial.png, meta.json) as file paths: sent as they are."""
+    d = Path(folder)
+    meta = json.loads((d / "meta.json").read_text())
+    i = meta["intrinsics"]
+    return dict(rgb=d / "rgb.png", depth=d / "depth.png", initial=d / "initial.png",
+                intrinsics=(i["fx"], i["fy"], i["cx"], i["cy"]), depth_scale=meta.get("depth_scale", 0.001))
 
 
 def camera(frame_dirs: list[str], n: int) -> Iterator[dict]:
     """Frames as ``GrpcClient.request`` keyword arguments (a stand-in for the robot's camera driver)."""
-    if frame_dirs:
-        from rice_engine.data.frame_format import read_frame
-
-        for i in range(n):
-            frame, _, initial = read_frame(frame_dirs[i % len(frame_dirs)])
-            yield dict(rgb=frame.rgb, depth=frame.depth, initial=initial, intrinsics=frame.intrinsics)
-    else:
-        from service.testing import synthetic_frame
-
-        for i in range(n):
-            rgb, depth, initial, intr = synthetic_frame(120, 160, 3 + i % 4, seed=i)
-            yield dict(rgb=rgb, depth=depth, initial=initial, intrinsics=intr)
+    for i in range(n):
+        yield frame_files(frame_dirs[i % len(frame_dirs)]) if frame_dirs else synthetic_frame(i)
 
 
 def run(target: str, frame_dirs: list[str], frames: int, hz: float, deadline_ms: float,
@@ -69,13 +93,13 @@ def run(target: str, frame_dirs: list[str], frames: int, hz: float, deadline_ms:
             for out in client.stream(requests()):
                 if out.error is not None:
                     counts["refused"] += 1
-                    print(f"{out.request_id}: refused {out.error.code} ({out.error.message}); "
+                    print(f"{out.request_id}: refused, {type(out.error).__name__} ({out.error.message}); "
                           f"retry after {out.error.retry_after_s or 0:.1f} s")
                     continue
                 counts["partial" if out.partial else "ok"] += 1
                 act_on(out)
-        except RiceError as e:  # the stream itself failed (server gone, shutting down)
-            print(f"stream ended: {e.code}: {e.message}", file=sys.stderr)
+        except RiceError as e:  # the stream itself failed (server gone, shutting down, wrong API key)
+            print(f"stream ended: {type(e).__name__} ({e.code}): {e.message}", file=sys.stderr)
     return counts
 
 

@@ -59,6 +59,9 @@ class Refiner:
         # validation frames (model card); 0 (the paper's strict "better than the parent") otherwise
         self.default_margin = float(self.meta.get("margin", 0.0))
         self.default_add_margin = self.meta.get("add_margin")  # None: the margin
+        # the Add op's margin when the foreground is the engine's own table-plane estimate (it
+        # holds unlabelled clutter: monitors, cables, the far table edge), if the checkpoint has one
+        self.default_add_margin_estimated = self.meta.get("add_margin_estimated_foreground")
         # the smallest surface step (m) along a split's cut: calibrated per checkpoint; 0 = no check
         self.default_min_cut_step = float(self.meta.get("min_cut_step", 0.0))
         # how the tree becomes uncertainty: "leaves" (the paper: contours over the leaves) or
@@ -126,7 +129,7 @@ class Refiner:
                 params: Optional[RefineParams], should_stop: Optional[Callable[[], bool]],
                 keep_tree: bool) -> RefineResult:
         t0 = time.perf_counter()
-        params = self.resolve_params(params)
+        params = self.resolve_params(params, estimated_foreground=foreground is None)
         initial, foreground, xyz, valid = self._check_inputs(frame, initial_labels, foreground, "initial")
         hw = initial.shape
         deadline = t0 + params.deadline_ms / 1000.0 if params.deadline_ms is not None else None
@@ -283,8 +286,10 @@ class Refiner:
             raise InputError("depth", "no valid depth in the frame (all zero, NaN or out of range)")
         return labels, foreground, xyz, valid
 
-    def resolve_params(self, params: Optional[RefineParams] = None) -> RefineParams:
-        """Validated params with the model's defaults filled in (the threshold)."""
+    def resolve_params(self, params: Optional[RefineParams] = None, estimated_foreground: bool = False) -> RefineParams:
+        """Validated params with the model's defaults filled in (threshold, margins, cut step).
+        ``estimated_foreground``: the Add op will use the engine's table-plane estimate (no
+        foreground given), which takes the checkpoint's stricter add margin if it has one."""
         import dataclasses
 
         params = (params or RefineParams()).validate()
@@ -294,6 +299,8 @@ class Refiner:
             params = dataclasses.replace(params, margin=self.default_margin)
         if params.add_margin is None:
             add = self.default_add_margin
+            if estimated_foreground and self.default_add_margin_estimated is not None:
+                add = self.default_add_margin_estimated
             params = dataclasses.replace(params, add_margin=float(params.margin if add is None else add))
         if params.min_cut_step is None:
             params = dataclasses.replace(params, min_cut_step=self.default_min_cut_step)

@@ -29,9 +29,10 @@ def colorize(labels: np.ndarray) -> np.ndarray:
 
 
 def overlay(rgb: np.ndarray, labels: np.ndarray, uncertainty: Optional[np.ndarray] = None,
-            initial: Optional[np.ndarray] = None) -> np.ndarray:
-    """uint8 RGB panels side by side: [initial over RGB |] refined over RGB [| uncertainty heat map]."""
-    import cv2
+            initial: Optional[np.ndarray] = None, uncertain_ids: tuple[int, ...] = ()) -> np.ndarray:
+    """uint8 RGB panels side by side: [initial over RGB |] refined over RGB [| uncertainty: heat over the
+    dimmed image, the objects on the "look here" list outlined]."""
+    from rice_engine.viz import uncertainty_view
 
     def blend(lab: np.ndarray) -> np.ndarray:
         col = colorize(lab)
@@ -44,8 +45,7 @@ def overlay(rgb: np.ndarray, labels: np.ndarray, uncertainty: Optional[np.ndarra
 
     panels = ([blend(initial)] if initial is not None else []) + [blend(labels)]
     if uncertainty is not None:
-        u = np.clip(uncertainty * 255.0, 0, 255).astype(np.uint8)
-        panels.append(cv2.cvtColor(cv2.applyColorMap(u, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB))
+        panels.append(uncertainty_view(rgb, labels, uncertainty, uncertain_ids=uncertain_ids))
     return np.concatenate(panels, axis=1)
 
 
@@ -65,7 +65,8 @@ def write_outputs(out_dir: Path, out: Any, rgb: Optional[np.ndarray] = None,
     (out_dir / f"{stem}result.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     written.append(out_dir / f"{stem}result.json")
     if rgb is not None and out.labels is not None:
-        rio.write_rgb(out_dir / f"{stem}overlay.png", overlay(rgb, out.labels, out.uncertainty, initial))
+        look = tuple(int(o["id"]) for o in (out.objects or []) if o.get("uncertain"))
+        rio.write_rgb(out_dir / f"{stem}overlay.png", overlay(rgb, out.labels, out.uncertainty, initial, look))
         written.append(out_dir / f"{stem}overlay.png")
     return written
 
@@ -73,7 +74,8 @@ def write_outputs(out_dir: Path, out: Any, rgb: Optional[np.ndarray] = None,
 # --------------------------------------------------------------------------- rice client
 def _params_from_args(a: argparse.Namespace) -> dict[str, Any]:
     p = {k: getattr(a, k) for k in ("iterations", "branch", "perturbations", "threshold", "max_nodes",
-                                     "max_edges", "min_size") if getattr(a, k) is not None}
+                                     "max_edges", "min_size", "margin", "add_margin", "min_cut_step", "split_pool")
+         if getattr(a, k) is not None}
     if a.ops:
         p["ops"] = a.ops.split(",")
     return p
@@ -258,6 +260,15 @@ def register(subparsers) -> None:
                       ("max-nodes", int), ("max-edges", int), ("min-size", int)):
         t.add_argument(f"--{name}", type=typ, default=None)
     t.add_argument("--ops", default=None, help="comma-separated subset of split,merge,delete,add")
+    t.add_argument("--margin", type=float, default=None,
+                   help="SGS-Net score a child needs above its parent, in [-1, 1] (default: the checkpoint's)")
+    t.add_argument("--add-margin", type=float, default=None,
+                   help="the same for the Add op's children, in [-1, 1] (default: the checkpoint's)")
+    t.add_argument("--min-cut-step", type=float, default=None,
+                   help="metres of surface step a split needs along its cut, in [0, 1]; 0 = off "
+                        "(default: the checkpoint's)")
+    t.add_argument("--split-pool", type=int, default=None,
+                   help="alternative cuts kept per mask, 1-5 (default 1: SplitNet's best cut only)")
     p.add_argument("--score", action="store_true",
                    help="POST /v1/score (gRPC Score): SGS-Net's quality estimate of the labels, keep probability "
                         "per mask and uncovered foreground regions; writes score.json and missed_labels.png")

@@ -21,9 +21,9 @@ import grpc
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+from rice_client._proto.rice.v1 import refiner_pb2 as pb
+from rice_client._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
 
-from ._proto.rice.v1 import refiner_pb2 as pb
-from ._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
 from .codecs import new_request_id
 from .config import Settings
 from .core import RefineCore

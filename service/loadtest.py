@@ -325,7 +325,7 @@ class _GrpcCaller:
     def __init__(self, target: str, api_key: Optional[str], timeout_s: float):
         import grpc
 
-        from ._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
+        from rice_client._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
 
         self.grpc = grpc
         self.channel = grpc.insecure_channel(target, options=[("grpc.max_receive_message_length", 256 << 20),
@@ -338,7 +338,7 @@ class _GrpcCaller:
         self.channel.close()
 
     def __call__(self, fr: _Frame, rid: str, seed: int, deadline_ms: Optional[float], o: Outcome) -> None:
-        from ._proto.rice.v1 import refiner_pb2 as pb
+        from rice_client._proto.rice.v1 import refiner_pb2 as pb
 
         req = pb.RefineRequest()
         req.CopyFrom(fr.proto)

@@ -5,10 +5,10 @@ from __future__ import annotations
 from typing import Any, Optional
 
 from google.protobuf.message import DecodeError
+from rice_client._proto.rice.v1 import refiner_pb2 as pb
 
 from rice_engine.types import RefineResult, ScoreResult
 
-from ._proto.rice.v1 import refiner_pb2 as pb
 from .codecs import (Blob, DecodedRequest, DecodedScoreRequest, Encoded, OptionsIn, ScoreOptionsIn, encode_missed,
                      encode_outputs, parse_options, score_summary, summary)
 from .errors import InvalidRequest, ServiceError
@@ -16,7 +16,8 @@ from .errors import InvalidRequest, ServiceError
 _ENC = {pb.Image.PNG: "png", pb.Image.JPEG: "jpeg", pb.Image.RAW: "raw", pb.Image.ENCODING_UNSPECIFIED: None}
 _DT = {pb.Image.UINT8: "uint8", pb.Image.UINT16: "uint16", pb.Image.FLOAT32: "float32"}
 _DT_BACK = {v: k for k, v in _DT.items()}
-_TREE = ("iterations", "branch", "perturbations", "threshold", "min_size", "use_sgs")
+_TREE = ("iterations", "branch", "perturbations", "threshold", "min_size", "use_sgs", "margin", "add_margin",
+         "min_cut_step", "split_pool")
 _BUDGET = ("max_nodes", "max_edges", "deadline_ms")
 
 
@@ -114,7 +115,7 @@ def response_message(result: RefineResult, req: DecodedRequest, extra_timings: d
         getattr(msg, name).CopyFrom(_image(e))
     for o in s["objects"]:
         msg.objects.add(id=int(o["id"]), area=int(o["area"]), bbox=[int(v) for v in o["bbox"]],
-                        confidence=float(o["confidence"]), op=str(o["op"]))
+                        confidence=float(o["confidence"]), op=str(o["op"]), uncertain=bool(o.get("uncertain", False)))
     for k, v in s["stats"].items():
         setattr(msg.stats, k, v)
     for k, v in s["timings"].items():

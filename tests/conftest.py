@@ -17,3 +17,21 @@ def ycbv_root() -> Path:
     if not YCBV.is_dir():
         pytest.skip(f"real YCB-Video frames not found at {YCBV} (set RICE_SHARED)")
     return YCBV
+
+
+@pytest.fixture(scope="session")
+def real_service():
+    """One real ``rice serve`` with the shipped engine on loopback, shared by the browser and C++ client tests.
+
+    One CPU worker with one torch thread (so an in-process ``Refiner`` with one thread gives the same
+    labels); deadlines and the stall timeout are generous so that a busy test machine slows it down
+    rather than failing it.
+    """
+    pytest.importorskip("torch")
+    from helpers import ServeProcess
+
+    srv = ServeProcess(["--workers-per-device", "1", "--torch-threads", "1", "--default-deadline-ms", "120000",
+                        "--stall-timeout-s", "120"],
+                       engine="rice_engine.refiner:Refiner", ready_s=600)
+    yield srv
+    srv.close(graceful=True)

@@ -28,11 +28,11 @@ def metric(url: str, name: str, headers=None, **labels) -> float:
 class ServeProcess:
     """A real ``rice serve`` subprocess on ephemeral loopback ports (stub engine by default).
 
-    ``extra`` are more ``rice serve`` flags. The ports are read from the server's JSON
-    "serving" log line; every stderr line is kept in ``lines``.
+    ``extra`` are more ``rice serve`` flags; ``ready_s`` is how long its workers may take to load.
+    The ports are read from the server's JSON "serving" log line; every stderr line is kept in ``lines``.
     """
 
-    def __init__(self, extra: list[str], engine: str = "service.testing:StubRefiner"):
+    def __init__(self, extra: list[str], engine: str = "service.testing:StubRefiner", ready_s: float = 30.0):
         import json
         import subprocess
         import sys
@@ -62,7 +62,9 @@ class ServeProcess:
             raise AssertionError("server did not start:\n" + "".join(self.lines))
         self.url = f"http://127.0.0.1:{self.ports['http']}"
         self.grpc = f"127.0.0.1:{self.ports['grpc']}"
-        assert wait_for(lambda: httpx.get(self.url + "/readyz").status_code == 200, 30), "never ready"
+        if not wait_for(lambda: httpx.get(self.url + "/readyz").status_code == 200, ready_s, 0.1):
+            self.close()
+            raise AssertionError("never ready:\n" + "".join(self.lines[-20:]))
 
     def logged(self) -> list[dict]:
         import json

@@ -631,3 +631,13 @@ def test_different_seeds_grow_different_trees_and_a_seed_repeats(refiner, scene,
     assert layout(a) == layout(again) and a.stats == again.stats
     assert np.array_equal(a.labels, again.labels) and a.score == again.score
     assert {n.graph.keyset for n in a.tree.nodes} != {n.graph.keyset for n in b.tree.nodes}
+
+
+def test_add_margin_is_stricter_with_the_estimated_foreground(refiner):
+    r = Refiner(refiner.nets, torch.device("cpu"), "meta-test",
+                {"margin": 0.03, "add_margin": 0.1, "add_margin_estimated_foreground": 0.2})
+    assert r.resolve_params(RefineParams()).add_margin == 0.1  # a foreground was given
+    assert r.resolve_params(RefineParams(), estimated_foreground=True).add_margin == 0.2
+    assert r.resolve_params(RefineParams(add_margin=0.05), estimated_foreground=True).add_margin == 0.05
+    plain = Refiner(refiner.nets, torch.device("cpu"), "meta-test", {"margin": 0.03, "add_margin": 0.1})
+    assert plain.resolve_params(RefineParams(), estimated_foreground=True).add_margin == 0.1

@@ -497,7 +497,7 @@ def test_truncated_protobufs_rest_and_grpc(served) -> None:
             assert ei.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (n, ei.value.code(), ei.value.details())
             assert dict(ei.value.trailing_metadata())["rice-error-field"]
         # in a stream, a corrupt frame is one error answer; the frames around it are refined
-        from service._proto.rice.v1 import refiner_pb2 as pb
+        from rice_client._proto.rice.v1 import refiner_pb2 as pb
 
         out = [pb.RefineResponse.FromString(m) for m in stream(iter([VALID_PB, VALID_PB[:-7], VALID_PB]), timeout=20)]
         assert [o.HasField("error") for o in out] == [False, True, False]
@@ -508,7 +508,7 @@ def test_truncated_protobufs_rest_and_grpc(served) -> None:
 
 
 def test_absurd_raw_dimensions_over_grpc(served) -> None:
-    from service._proto.rice.v1 import refiner_pb2 as pb
+    from rice_client._proto.rice.v1 import refiner_pb2 as pb
 
     ch = grpc.insecure_channel(served.grpc)
     call = ch.unary_unary("/rice.v1.Refiner/Refine", request_serializer=None, response_deserializer=None)

@@ -11,9 +11,9 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
+from rice_client._proto.rice.v1 import refiner_pb2 as pb
+from rice_client._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
 from rice_engine import io as rio
-from service._proto.rice.v1 import refiner_pb2 as pb
-from service._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
 from service.client import GrpcClient, RiceError
 from service.config import Settings
 from service.server import ThreadedServer
@@ -107,10 +107,13 @@ def test_stream_in_order_with_per_frame_errors(stub, frame) -> None:
      "depth.dtype"),
     (lambda r: setattr(r.budget, "deadline_ms", -5), "budget.deadline_ms"),
     (lambda r: r.tree.ops.append("explode"), "tree.ops.0"),
+    (lambda r: setattr(r.tree, "margin", -1.5), "tree.margin"),
+    (lambda r: setattr(r.tree, "add_margin", float("nan")), "tree.add_margin"),
+    (lambda r: setattr(r.tree, "min_cut_step", 2.0), "tree.min_cut_step"),
     (lambda r: setattr(r, "request_id", "bad id with spaces"), "request_id"),
     (lambda r: r.foreground.CopyFrom(pb.Image(encoding=pb.Image.PNG, data=b"\0" * (MAX_PAYLOAD + 10))), "payload"),
-], ids=["corrupt_rgb", "no_initial", "no_intrinsics", "raw_size", "raw_dtype", "deadline", "ops", "request_id",
-        "oversize"])
+], ids=["corrupt_rgb", "no_initial", "no_intrinsics", "raw_size", "raw_dtype", "deadline", "ops", "margin",
+        "add_margin", "min_cut_step", "request_id", "oversize"])
 def test_invalid_argument_names_the_field(stub, server, frame, mutate, field) -> None:
     pool = server.server.pool
     accepted = pool.counters["accepted"]

@@ -92,3 +92,11 @@ def test_reliability_bins_and_ece():
     bins = {round(b["bin"][0], 1): b for b in r["bins"]}
     assert bins[0.9]["right"] == 1.0 and bins[0.1]["right"] == 0.5
     assert np.isclose(r["ece"], 0.5 * 0.05 + 0.5 * 0.35)
+
+
+def test_best_threshold_separates_wrong_from_right():
+    from rice_engine.experiments.uncertainty import best_threshold
+
+    t = best_threshold([0.2, 0.3, 0.9, 0.95, 0.4], [False, False, True, True, True])
+    assert 0.3 < t["below"] <= 0.4 and t["wrong_flagged"] == 1.0 and t["right_flagged"] == 0.0
+    assert best_threshold([0.5, 0.6], [True, True])["below"] == 0.0  # nothing wrong: flag nothing

@@ -59,7 +59,7 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
     from ..ops.graph_ops import OpContext
     from ..tree import score_graphs
 
-    p = refiner.resolve_params(params)
+    p = refiner.resolve_params(params, estimated_foreground=foreground == "estimate")
     margin = p.margin or 0.0
     add_margin = margin if p.add_margin is None else p.add_margin
     rng = np.random.default_rng(seed)

@@ -101,6 +101,22 @@ def reliability(conf: Sequence[float], right: Sequence[bool], bins: int = BINS) 
     return {"bins": rows, "ece": float(ece)}
 
 
+def best_threshold(conf: Sequence[float], right: Sequence[bool]) -> dict[str, float]:
+    """The confidence below which an object goes on the "look here" list that maximises Youden's
+    J (share of wrong objects flagged − share of right objects flagged), with both shares."""
+    c = np.asarray(conf, float)
+    r = np.asarray(right, bool)
+    best = {"below": 0.0, "j": 0.0, "wrong_flagged": 0.0, "right_flagged": 0.0}
+    if not r.any() or r.all():
+        return best
+    for t in np.unique(np.concatenate([c, [1.0 + 1e-9]])):
+        flag = c < t
+        tpr, fpr = float(flag[~r].mean()), float(flag[r].mean())
+        if tpr - fpr > best["j"] + 1e-12:
+            best = {"below": float(t), "j": tpr - fpr, "wrong_flagged": tpr, "right_flagged": fpr}
+    return best
+
+
 def run_uncertainty(refiner, frames, methods: Sequence[str], params: RefineParams, foreground: str = "estimate",
                     seed: int = 0) -> dict[str, Any]:
     from ..experiments.judgement import auroc
@@ -132,7 +148,8 @@ def run_uncertainty(refiner, frames, methods: Sequence[str], params: RefineParam
             bar.update(1)
         per_method[method] = {v: _aurocs(m_acc[v], auroc) for v in VARIANTS}
     bar.close()
-    pooled = {v: {**_aurocs(acc[v], auroc), "reliability": reliability(acc[v]["obj_conf"], acc[v]["obj_right"])}
+    pooled = {v: {**_aurocs(acc[v], auroc), "reliability": reliability(acc[v]["obj_conf"], acc[v]["obj_right"]),
+                  "threshold": best_threshold(acc[v]["obj_conf"], acc[v]["obj_right"])}
               for v in VARIANTS}
     return {"variants": pooled, "per_method": per_method, "frames": len(frames), "methods": list(methods),
             "mean_leaves": float(np.mean(leaves)), "mean_weighed_graphs": float(np.mean(weighed)),
@@ -155,10 +172,14 @@ def markdown_uncertainty(r: dict[str, Any]) -> list[str]:
              f"{r['frames']} frames × {len(r['methods'])} initial methods ({', '.join(r['methods'])}); "
              f"mean leaves per tree {r['mean_leaves']:.2f}, graphs SGS-Net weighed {r['mean_weighed_graphs']:.1f}, "
              f"{r['sec_per_frame']:.2f} s a frame", "",
-             "| estimator | pixel AUROC | object AUROC | wrong / right objects | ECE |", "| --- | --- | --- | --- | --- |"]
+             "| estimator | pixel AUROC | object AUROC | wrong / right objects | ECE | best 'look here' threshold "
+             "(wrong / right flagged) |", "| --- | --- | --- | --- | --- | --- |"]
     for v, x in r["variants"].items():
+        t = x.get("threshold") or {}
         lines.append(f"| {v} | {x['pixel_auroc']:.3f} | {x['object_auroc']:.3f} | "
-                     f"{x['objects'][0]} / {x['objects'][1]} | {x['reliability']['ece']:.3f} |")
+                     f"{x['objects'][0]} / {x['objects'][1]} | {x['reliability']['ece']:.3f} | "
+                     f"< {t.get('below', 0):.2f} ({100 * t.get('wrong_flagged', 0):.0f} % / "
+                     f"{100 * t.get('right_flagged', 0):.0f} %) |")
     lines += ["", "Per initial method (pixel / object AUROC):", "",
               "| method | " + " | ".join(r["variants"]) + " |", "| --- |" + " --- |" * len(r["variants"])]
     for m, per in r["per_method"].items():

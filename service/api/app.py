@@ -12,7 +12,7 @@ from ..metrics import ServiceMetrics
 from ..pool import WorkerPool
 from .middleware import ObserveMiddleware
 from .problems import install_handlers
-from .routes import ROUTERS
+from .routes import MOUNTS, ROUTERS
 
 
 def create_app(settings: Settings, pool: WorkerPool, metrics: ServiceMetrics) -> FastAPI:
@@ -22,7 +22,9 @@ def create_app(settings: Settings, pool: WorkerPool, metrics: ServiceMetrics) ->
         description=("Refines instance masks of unseen objects in cluttered RGB-D scenes (RICE, CoRL 2021). "
                      "Send an RGB-D frame and an initial segmentation; get a refined segmentation, per-pixel "
                      "contour uncertainty and per-object confidence. `POST /v1/score` estimates the quality of "
-                     "any segmentation without refining it. The same API exists over gRPC (rice.v1.Refiner)."),
+                     "any segmentation without refining it. The same API exists over gRPC (rice.v1.Refiner). "
+                     "A viewer for this API is at `/ui`."),
+        docs_url=None, redoc_url=None,  # routes/docs.py serves /docs from installed files (FastAPI's use a CDN)
     )
     app.state.settings = settings
     app.state.pool = pool
@@ -32,4 +34,6 @@ def create_app(settings: Settings, pool: WorkerPool, metrics: ServiceMetrics) ->
     install_handlers(app)
     for router in ROUTERS:
         app.include_router(router)
+    for mount in MOUNTS:
+        mount(app)
     return app

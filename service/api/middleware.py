@@ -18,8 +18,12 @@ from .problems import problem_response
 log = logging.getLogger("rice.api")
 
 PUBLIC_PATHS = {"/healthz", "/readyz", "/metrics"}
-DOC_PATHS = {"/docs", "/docs/oauth2-redirect", "/openapi.json", "/redoc"}
-KNOWN_ROUTES = {"/v1/refine", "/v1/score", "/v1/models", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json"}
+DOC_PATHS = {"/docs", "/docs/oauth2-redirect", "/openapi.json", "/ui", "/ui/"}
+# the docs' and the viewer's static files and the bundled demo frame: public like the docs (the viewer then
+# sends the key the user types with every API call)
+DOC_PREFIXES = ("/docs/assets/", "/ui/assets/", "/ui/demo/")
+KNOWN_ROUTES = {"/v1/refine", "/v1/score", "/v1/models", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json",
+                "/ui"}
 
 
 class ObserveMiddleware:
@@ -30,7 +34,8 @@ class ObserveMiddleware:
         self.key = settings.api_key.encode() if settings.api_key else None
 
     def _authorized(self, headers: Headers, path: str) -> bool:
-        if self.key is None or (self.settings.public_probes and (path in PUBLIC_PATHS or path in DOC_PATHS)):
+        if self.key is None or (self.settings.public_probes and (path in PUBLIC_PATHS or path in DOC_PATHS
+                                                                 or path.startswith(DOC_PREFIXES))):
             return True
         given = headers.get("x-api-key")
         if given is None:

@@ -22,8 +22,11 @@ class ObjectOut(BaseModel):
     id: int
     area: int
     bbox: list[int] = Field(description="x0, y0, x1, y1 (exclusive)")
-    confidence: float = Field(description="fraction of tree leaves holding this mask")
+    confidence: float = Field(description="weighted share of the graphs the search weighed that hold this mask "
+                                          "(see the model card)")
     op: str = Field(description="initial, split, merge or add")
+    uncertain: bool = Field(False, description="on the \"look here\" list: confidence below the checkpoint's "
+                                               "threshold")
 
 
 class RefineResponseJSON(BaseModel):

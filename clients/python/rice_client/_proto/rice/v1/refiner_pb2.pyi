@@ -63,7 +63,7 @@ class Intrinsics(_message.Message):
     def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ...) -> None: ...
 
 class TreeParams(_message.Message):
-    __slots__ = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs")
+    __slots__ = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs", "margin", "add_margin", "min_cut_step", "split_pool")
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     BRANCH_FIELD_NUMBER: _ClassVar[int]
     PERTURBATIONS_FIELD_NUMBER: _ClassVar[int]
@@ -71,6 +71,10 @@ class TreeParams(_message.Message):
     OPS_FIELD_NUMBER: _ClassVar[int]
     MIN_SIZE_FIELD_NUMBER: _ClassVar[int]
     USE_SGS_FIELD_NUMBER: _ClassVar[int]
+    MARGIN_FIELD_NUMBER: _ClassVar[int]
+    ADD_MARGIN_FIELD_NUMBER: _ClassVar[int]
+    MIN_CUT_STEP_FIELD_NUMBER: _ClassVar[int]
+    SPLIT_POOL_FIELD_NUMBER: _ClassVar[int]
     iterations: int
     branch: int
     perturbations: int
@@ -78,7 +82,11 @@ class TreeParams(_message.Message):
     ops: _containers.RepeatedScalarFieldContainer[str]
     min_size: int
     use_sgs: bool
-    def __init__(self, iterations: _Optional[int] = ..., branch: _Optional[int] = ..., perturbations: _Optional[int] = ..., threshold: _Optional[float] = ..., ops: _Optional[_Iterable[str]] = ..., min_size: _Optional[int] = ..., use_sgs: _Optional[bool] = ...) -> None: ...
+    margin: float
+    add_margin: float
+    min_cut_step: float
+    split_pool: int
+    def __init__(self, iterations: _Optional[int] = ..., branch: _Optional[int] = ..., perturbations: _Optional[int] = ..., threshold: _Optional[float] = ..., ops: _Optional[_Iterable[str]] = ..., min_size: _Optional[int] = ..., use_sgs: _Optional[bool] = ..., margin: _Optional[float] = ..., add_margin: _Optional[float] = ..., min_cut_step: _Optional[float] = ..., split_pool: _Optional[int] = ...) -> None: ...
 
 class Budget(_message.Message):
     __slots__ = ("max_nodes", "max_edges", "deadline_ms")
@@ -127,18 +135,20 @@ class RefineRequest(_message.Message):
     def __init__(self, request_id: _Optional[str] = ..., rgb: _Optional[_Union[Image, _Mapping]] = ..., depth: _Optional[_Union[Image, _Mapping]] = ..., xyz: _Optional[_Union[Image, _Mapping]] = ..., initial: _Optional[_Union[Image, _Mapping]] = ..., foreground: _Optional[_Union[Image, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ..., tree: _Optional[_Union[TreeParams, _Mapping]] = ..., budget: _Optional[_Union[Budget, _Mapping]] = ..., seed: _Optional[int] = ..., outputs: _Optional[_Union[OutputOptions, _Mapping]] = ...) -> None: ...
 
 class ObjectInfo(_message.Message):
-    __slots__ = ("id", "area", "bbox", "confidence", "op")
+    __slots__ = ("id", "area", "bbox", "confidence", "op", "uncertain")
     ID_FIELD_NUMBER: _ClassVar[int]
     AREA_FIELD_NUMBER: _ClassVar[int]
     BBOX_FIELD_NUMBER: _ClassVar[int]
     CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     OP_FIELD_NUMBER: _ClassVar[int]
+    UNCERTAIN_FIELD_NUMBER: _ClassVar[int]
     id: int
     area: int
     bbox: _containers.RepeatedScalarFieldContainer[int]
     confidence: float
     op: str
-    def __init__(self, id: _Optional[int] = ..., area: _Optional[int] = ..., bbox: _Optional[_Iterable[int]] = ..., confidence: _Optional[float] = ..., op: _Optional[str] = ...) -> None: ...
+    uncertain: bool
+    def __init__(self, id: _Optional[int] = ..., area: _Optional[int] = ..., bbox: _Optional[_Iterable[int]] = ..., confidence: _Optional[float] = ..., op: _Optional[str] = ..., uncertain: _Optional[bool] = ...) -> None: ...
 
 class TreeStats(_message.Message):
     __slots__ = ("graphs", "nodes", "edges", "expansions", "accepted", "rejected", "failed", "leaves", "depth", "budget_exhausted", "cache_hits", "cache_misses")
