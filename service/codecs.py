@@ -93,7 +93,8 @@ class TreeIn(_Strict):
                                   "above its parent (default: the checkpoint's calibrated value, 0.03 shipped; "
                                   "0 = the paper's rule)")
     add_margin: Optional[Num] = Field(None, ge=-1, le=1, description="the same for children made by the Add op "
-                                      "(default: the checkpoint's, 0.2 shipped; else margin)")
+                                      "(default: the checkpoint's: 0.1 shipped with a foreground, 1.0 = no adds "
+                                      "when the engine estimates the foreground; else margin)")
     min_cut_step: Optional[Num] = Field(None, ge=0, le=1, description="metres: a split is proposed only where the "
                                         "surfaces on the two sides of its cut lie this far apart (default: the "
                                         "checkpoint's, 0.01 shipped; 0 = no check)")
