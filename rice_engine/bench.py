@@ -144,8 +144,11 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
 
     frame, gt = bench_scene(objects, 0)
     initial = simulate_initial(gt, "uoisnet3d", seed=0)
-    ref = refiner.resolve_params(RefineParams(threshold=threshold))
-    out: dict[str, Any] = {"threshold": ref.threshold, "machine": {"platform": platform.platform(), "processor": platform.processor(),
+    # the paper's acceptance rule (any improvement, no surface check): the search the reference
+    # implementation runs, whatever a checkpoint's calibrated margins would keep of it (with the
+    # shipped ones the tree on this box scene keeps no child, and a one-graph "search" times nothing)
+    ref = refiner.resolve_params(RefineParams(threshold=threshold, margin=0.0, add_margin=0.0, min_cut_step=0.0))
+    out: dict[str, Any] = {"threshold": ref.threshold, "rules": "paper (margin 0, add margin 0, no surface check)", "machine": {"platform": platform.platform(), "processor": platform.processor(),
                                        "torch": torch.__version__, "threads": torch.get_num_threads(),
                                        "device": refiner.device},
                            "model_version": refiner.version, "objects": objects,
@@ -196,7 +199,7 @@ def format_report(r: dict[str, Any]) -> str:
     lines = [f"engine benchmark — {r['machine']['platform']}, torch {r['machine']['torch']}, "
              f"{r['machine']['threads']} threads, {r['machine']['device']}, weights {r['model_version']}",
              f"reference case: 640×480, {r['objects']} objects ({r['initial_objects']} initial masks), K=3 B=3, 350/1750, "
-             f"threshold {r['threshold']}",
+             f"threshold {r['threshold']}, acceptance: {r.get('rules', 'checkpoint')}",
              "", f"{'mode':<10}{'p50 s':>8}{'p90 s':>8}{'graphs':>8}{'crops':>7}  " + " ".join(f"{s[:10]:>10}" for s in STAGES + ('bookkeeping',))]
     for mode in ("cached", "uncached"):
         c = ref[mode]

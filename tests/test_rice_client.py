@@ -283,11 +283,11 @@ def test_params_and_refine_params() -> None:
     @dataclass
     class EngineParams:  # an engine with a field the API does not carry: fine at its default only
         margin: float = 0.0
-        split_pool: int = 1
+        beam_width: int = 1
 
     assert build_options(params=EngineParams(margin=0.2)) == {"tree": {"margin": 0.2}}
-    with pytest.raises(ValueError, match="split_pool"):
-        build_options(params=EngineParams(split_pool=3))
+    with pytest.raises(ValueError, match="beam_width"):
+        build_options(params=EngineParams(beam_width=3))
     with pytest.raises(ValueError, match="rgb"):
         rice_client.prepare_images(rgb=np.zeros((4, 4, 3), np.float32))
     with pytest.raises(ValueError, match=r"\[0, 65535\]"):
