@@ -23,6 +23,7 @@ from typing import Annotated, Any, Literal, Optional
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
+from rice_client.images import sniff
 from rice_engine import io as rio
 from rice_engine.types import (Frame, InputError, Intrinsics, RefineParams, RefineResult, ScoreResult,
                                validate_labels)
@@ -30,9 +31,6 @@ from rice_engine.types import (Frame, InputError, Intrinsics, RefineParams, Refi
 from .config import Settings
 from .errors import InvalidRequest
 
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-JPEG_MAGIC = b"\xff\xd8\xff"
-NPY_MAGIC = b"\x93NUMPY"
 OUTPUT_NAMES = ("labels", "uncertainty", "contour_mean")
 DEFAULT_OUTPUTS = ("labels", "uncertainty")
 IMAGE_FIELDS = ("rgb", "depth", "xyz", "initial", "foreground")
@@ -184,14 +182,7 @@ class Blob:
             return self.encoding
         if self.encoding == "raw":
             return "raw"
-        head = bytes(self.data[:8])
-        if head.startswith(PNG_MAGIC):
-            return "png"
-        if head.startswith(JPEG_MAGIC):
-            return "jpeg"
-        if head.startswith(NPY_MAGIC):
-            return "npy"
-        return "unknown"
+        return sniff(self.data)
 
 
 def _npy_header(data: bytes, name: str) -> tuple[tuple[int, ...], np.dtype, int]:
