@@ -195,7 +195,9 @@ def test_restart_backoff_doubles_resets_and_is_counted(one_worker) -> None:
     print("\nrestart back-off (s):", [round(h, 2) for h in held])
     # consecutive failures: at once, then restart_backoff_s × 2, × 4 (0, 1.0, 2.0 s)
     assert held[0] < 0.4, held
-    assert 0.8 <= held[1] < 2.0, held
+    # the clock starts when the test sees the death, up to a few polls after the pool did: 0.3 s of
+    # slack below each back-off (0.77 s seen once on a loaded 2-core machine)
+    assert 0.7 <= held[1] < 2.0, held
     assert 1.7 <= held[2] < 3.5 and held[2] > held[1] + 0.5, held
     assert metric(url, "rice_worker_restarts_total", reason="exit") == before_metric + 3
     assert snapshot(url)["workers"][0]["restarts"] == before_slot + 3
