@@ -27,7 +27,7 @@ from .ops.graph_ops import OpContext
 from .tree import build_tree
 from .types import (Frame, InputError, MissedRegion, ObjectInfo, RefineParams, RefineResult, ScoredObject, ScoreResult,
                     validate_labels)
-from .uncertainty import contour_statistics, object_confidence, score_weights, weighed_graphs
+from .uncertainty import contour_statistics, estimator_graphs, object_confidence
 
 log = logging.getLogger(__name__)
 
@@ -104,10 +104,7 @@ class Refiner:
 
     def _uncertainty_graphs(self, tree) -> tuple[list, Optional[np.ndarray]]:
         """The graphs (and weights) the uncertainty map and object confidences are taken over."""
-        if self.uncertainty_estimator == "scored":
-            graphs, scores = weighed_graphs(tree)
-            return graphs, score_weights(scores, self.uncertainty_temperature)
-        return [tree.nodes[i].graph for i in tree.leaves()], None
+        return estimator_graphs(tree, self.uncertainty_estimator, self.uncertainty_temperature)
 
     # ------------------------------------------------------------------ refine
     def refine(self, frame: Frame, initial_labels: np.ndarray, foreground: Optional[np.ndarray] = None,

@@ -73,6 +73,15 @@ def score_weights(scores: Sequence[float], temperature: float) -> np.ndarray:
     return np.exp((s - s.max()) / temperature)
 
 
+def estimator_graphs(tree, estimator: str, temperature: float = 0.03) -> tuple[list[SegGraph], Optional[np.ndarray]]:
+    """The graphs (and weights) an estimator takes the uncertainty over: ``"leaves"`` (the paper)
+    or ``"scored"`` (every graph SGS-Net weighed, ``score_weights(·, temperature)``)."""
+    if estimator == "scored":
+        graphs, scores = weighed_graphs(tree)
+        return graphs, score_weights(scores, temperature)
+    return [tree.nodes[i].graph for i in tree.leaves()], None
+
+
 def weighed_graphs(tree) -> tuple[list[SegGraph], list[float]]:
     """Every graph SGS-Net scored in a sample tree: its nodes and the children it turned down."""
     nodes = list(tree.nodes) + list(getattr(tree, "rejected", []))

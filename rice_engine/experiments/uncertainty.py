@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..types import RefineParams
-from ..uncertainty import contour_map, contour_statistics, object_confidence, score_weights, weighed_graphs
+from ..uncertainty import contour_map, contour_statistics, estimator_graphs, object_confidence
 
 TOL = 3
 RIGHT_IOU = 0.75
@@ -74,13 +74,8 @@ def object_rightness(masks, gt: np.ndarray) -> list[bool]:
 def estimates(tree, variant: str) -> tuple[np.ndarray, list[float]]:
     """(pixel uncertainty H×W, confidence per mask of the best graph) for one estimator."""
     best = tree.nodes[tree.best()].graph
-    if variant == "leaves":
-        graphs = [tree.nodes[i].graph for i in tree.leaves()]
-        w = None
-    else:
-        t = float(variant.split("@", 1)[1])
-        graphs, scores = weighed_graphs(tree)
-        w = score_weights(scores, t)
+    name, _, t = variant.partition("@")
+    graphs, w = estimator_graphs(tree, name, float(t or 0))
     _, unc = contour_statistics(graphs, w)
     return unc, [object_confidence(m, graphs, weights=w) for m in best.masks]
 
