@@ -7,8 +7,8 @@ The interactive loop of the RICE paper (section 4.4), simulated. Each round the 
 2. segments it: the bundled classical segmenter (``--initial segment``, default) or a simulated
    initial method made from the ground truth (``--initial simulated --profile uoisnet3d``);
 3. refines it with RICE (the shipped weights) and reads the "look here" list: the refined objects
-   flagged ``uncertain`` (confidence, the share of the sample tree's graphs that hold the mask, below
-   the checkpoint's threshold; ``--uncertain-below`` overrides it);
+   flagged ``uncertain`` (confidence below the checkpoint's threshold; ``--uncertain-below``
+   overrides it; the confidence is the checkpoint's estimator's, see the model card);
 4. acts: grasps the most uncertain object (lowest confidence), simulated by removing the ground-truth
    object under its mask from the scene; the rest settles, and the next round starts.
 
@@ -39,6 +39,7 @@ import numpy as np
 from rice_engine.data.interactive import DEFAULTS, InteractiveScene
 from rice_engine.metrics import frame_metrics
 from rice_engine.types import ObjectInfo, RefineParams
+from rice_engine.uncertainty import ESTIMATORS
 
 PROBED_IOU = 0.5  # a look-here mask this close to a spot already probed empty is not probed again
 
@@ -214,10 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--deadline-ms", type=float, default=None, help="refinement budget per round (None: none)")
     r.add_argument("--uncertain-below", type=float, default=None,
                    help="confidence under which an object is uncertain (None: the checkpoint's)")
-    r.add_argument("--estimator", choices=("leaves", "scored"), default=None,
-                   help="how the tree becomes confidences: the paper's share of leaves, or every graph SGS-Net "
-                        "scored weighted by exp((s - s_max) / T) (None: the checkpoint's)")
-    r.add_argument("--temperature", type=float, default=None, help="T of --estimator scored (None: the checkpoint's)")
+    r.add_argument("--estimator", choices=ESTIMATORS, default=None,
+                   help="how the tree becomes confidences: the paper's share of leaves, every graph SGS-Net "
+                        "scored weighted by exp((s - s_max) / T), or that times the SO-Nets' doubts about "
+                        "each mask (evidence) (None: the checkpoint's)")
+    r.add_argument("--temperature", type=float, default=None,
+                   help="T of --estimator scored/evidence (None: the checkpoint's)")
     ap.add_argument("--max-interactions", type=int, default=20, help="stop after this many grasps")
     ap.add_argument("--out", type=Path, default=None, help="folder for a PNG per round and summary.json")
     return ap
@@ -240,7 +243,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                 return 2
             setattr(refiner, attr, getattr(a, flag))
     est = getattr(refiner, "uncertainty_estimator", "leaves")
-    if est == "scored":
+    if est in ("scored", "evidence"):
         est += f"@{refiner.uncertainty_temperature:g}"
     print(f"loaded {refiner.version} on {refiner.device} in {time.perf_counter() - t:.1f} s "
           f"(confidence: {est})", flush=True)

@@ -23,11 +23,12 @@ from .encoding import FrameEncoder
 from .graph import SegGraph
 from .nets.config import NetConfig
 from .nets.model import RiceNets, load_checkpoint
-from .ops.graph_ops import OpContext
+from .ops.graph_ops import DOUBT_KINDS, OpContext
 from .tree import build_tree
 from .types import (Frame, InputError, MissedRegion, ObjectInfo, RefineParams, RefineResult, ScoredObject, ScoreResult,
                     validate_labels)
-from .uncertainty import contour_statistics, estimator_graphs, object_confidence
+from .uncertainty import (contour_statistics, doubted_confidence, doubted_uncertainty, estimator_graphs,
+                          object_confidence)
 
 log = logging.getLogger(__name__)
 
@@ -64,13 +65,17 @@ class Refiner:
         self.default_add_margin_estimated = self.meta.get("add_margin_estimated_foreground")
         # the smallest surface step (m) along a split's cut: calibrated per checkpoint; 0 = no check
         self.default_min_cut_step = float(self.meta.get("min_cut_step", 0.0))
-        # how the tree becomes uncertainty: "leaves" (the paper: contours over the leaves) or
-        # "scored" (every graph SGS-Net weighed, softmax(score / temperature)); an object is on
-        # the "look here" list when its confidence is below ``uncertain_below`` (model card)
+        # how the tree becomes uncertainty: "leaves" (the paper: contours over the leaves),
+        # "scored" (every graph SGS-Net weighed, softmax(score / temperature)) or "evidence"
+        # (scored, times the SO-Nets' doubts about each mask; SplitNet's boundary belief in the
+        # map); an object is on the "look here" list when its confidence is below
+        # ``uncertain_below`` (model card)
         unc = dict(self.meta.get("uncertainty") or {})
         self.uncertainty_estimator = str(unc.get("estimator", "leaves"))
         self.uncertainty_temperature = float(unc.get("temperature", 0.03))
         self.uncertain_below = float(unc.get("uncertain_below", 0.5))
+        cal = unc.get("calibration")  # "evidence": (a, b) of sigmoid(a · ln p + b), fitted on validation
+        self.uncertainty_calibration = tuple(float(v) for v in cal) if cal else None
 
     @property
     def device(self) -> str:
@@ -157,16 +162,30 @@ class Refiner:
 
         t = time.perf_counter()
         best = tree.nodes[tree.best(params.use_sgs)]
+        late = deadline is not None and time.perf_counter() >= deadline
+        if tree.partial or late:  # no time left for the doubts: the estimator falls back to "scored"
+            doubts, split_belief = None, None
+        else:
+            doubts, split_belief = ctx.mask_doubts(best.graph)
+        timings["doubts"] = time.perf_counter() - t
+        t = time.perf_counter()
         graphs, weights = self._uncertainty_graphs(tree)
         contour_mean, uncertainty = contour_statistics(graphs, weights)
+        evidence = self.uncertainty_estimator == "evidence" and doubts is not None
+        if evidence:
+            uncertainty = doubted_uncertainty(uncertainty, split_belief)
         labels = np.zeros(hw, dtype=np.uint16)
         objects: list[ObjectInfo] = []
         for i, m in enumerate(best.graph.masks, start=1):
+            d = doubts[i - 1] if doubts is not None else ()
             m.paint(labels, i)
             y0, x0, y1, x1 = m.box
             conf = object_confidence(m, graphs, weights=weights)
+            if evidence:
+                conf = doubted_confidence(conf, d, self.uncertainty_calibration)
             objects.append(ObjectInfo(i, m.area, (x0, y0, x1, y1), conf, m.origin,
-                                      uncertain=conf < self.uncertain_below))
+                                      uncertain=conf < self.uncertain_below,
+                                      doubts={k: float(v) for k, v in zip(DOUBT_KINDS, d)}))
         timings["uncertainty"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
         if tree.partial:
@@ -177,7 +196,8 @@ class Refiner:
                                              "were added from the foreground")
         return RefineResult(labels=labels, uncertainty=uncertainty, contour_mean=contour_mean, objects=objects,
                             score=best.score, stats=tree.stats, timings=timings, partial=tree.partial,
-                            notes=notes, model_version=self.version, tree=tree if keep_tree else None)
+                            notes=notes, model_version=self.version, tree=tree if keep_tree else None,
+                            split_belief=split_belief)
 
     # ------------------------------------------------------------------ score
     def score(self, frame: Frame, labels: np.ndarray, foreground: Optional[np.ndarray] = None) -> float:

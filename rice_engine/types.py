@@ -299,10 +299,14 @@ class ObjectInfo:
     confidence: float
     op: str  # "initial", "split", "merge", "add"
     uncertain: bool = False  # on the "look here" list: confidence below the checkpoint's threshold
+    # the SO-Nets' doubts, each a probability that this op would fix the mask: "delete" (DeleteNet:
+    # not an object), "split" (SplitNet's best cut: two objects or more), "merge" (part of a
+    # touching mask); empty when not computed
+    doubts: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {"id": self.id, "area": self.area, "bbox": list(self.bbox), "confidence": self.confidence,
-                "op": self.op, "uncertain": self.uncertain}
+                "op": self.op, "uncertain": self.uncertain, "doubts": dict(self.doubts)}
 
 
 @dataclass
@@ -395,6 +399,8 @@ class RefineResult:
     notes: list[str] = field(default_factory=list)
     model_version: str = ""
     tree: Any = field(default=None, repr=False, compare=False)  # the SampleTree, with keep_tree=True
+    # float32 H×W: SplitNet's boundary probability inside each refined mask (0 elsewhere)
+    split_belief: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
 
     def summary(self) -> dict[str, Any]:
         """Everything but the arrays, JSON-ready."""

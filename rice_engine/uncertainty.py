@@ -73,10 +73,15 @@ def score_weights(scores: Sequence[float], temperature: float) -> np.ndarray:
     return np.exp((s - s.max()) / temperature)
 
 
+ESTIMATORS = ("leaves", "scored", "evidence")
+
+
 def estimator_graphs(tree, estimator: str, temperature: float = 0.03) -> tuple[list[SegGraph], Optional[np.ndarray]]:
     """The graphs (and weights) an estimator takes the uncertainty over: ``"leaves"`` (the paper)
-    or ``"scored"`` (every graph SGS-Net weighed, ``score_weights(·, temperature)``)."""
-    if estimator == "scored":
+    or ``"scored"`` / ``"evidence"`` (every graph SGS-Net weighed, ``score_weights(·, temperature)``)."""
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown uncertainty estimator {estimator!r} (one of {ESTIMATORS})")
+    if estimator in ("scored", "evidence"):
         graphs, scores = weighed_graphs(tree)
         return graphs, score_weights(scores, temperature)
     return [tree.nodes[i].graph for i in tree.leaves()], None
@@ -86,3 +91,51 @@ def weighed_graphs(tree) -> tuple[list[SegGraph], list[float]]:
     """Every graph SGS-Net scored in a sample tree: its nodes and the children it turned down."""
     nodes = list(tree.nodes) + list(getattr(tree, "rejected", []))
     return [n.graph for n in nodes], [float(n.score) for n in nodes]
+
+
+def doubted_confidence(share: float, doubts: Sequence[float],
+                       calibration: Optional[Sequence[float]] = None) -> float:
+    """The ``evidence`` estimator's object confidence: the (weighted) share of the graphs that
+    hold the mask times the probability that none of the SO-Nets' doubts about it is right,
+    p = share · Π(1 − doubt) (DeleteNet's p(not an object), SplitNet's best cut, the best merge).
+    The SO-Nets' probabilities are not calibrated for this product (it runs low), so with
+    ``calibration`` = (a, b), fitted on validation frames (``fit_calibration``), the answer is
+    sigmoid(a · ln p + b): the same order of objects, a probability of being right."""
+    d = np.clip(np.asarray(doubts, dtype=np.float64), 0.0, 1.0)
+    p = float(share * np.prod(1.0 - d))
+    if calibration is None:
+        return p
+    a, b = (float(v) for v in calibration)
+    return float(1.0 / (1.0 + np.exp(-(a * np.log(max(p, PROB_FLOOR)) + b))))
+
+
+PROB_FLOOR = 1e-6  # ln p of the calibration is taken at ≥ this
+
+
+def fit_calibration(raw: Sequence[float], right: Sequence[bool]) -> tuple[float, float]:
+    """(a, b) of sigmoid(a · ln p + b) that maximise the likelihood of ``right`` (Platt scaling of
+    ln p, by scipy's BFGS; a ≥ 0 keeps the order). (1, 0)-like defaults when one class is empty."""
+    from scipy.optimize import minimize
+
+    x = np.log(np.maximum(np.asarray(raw, dtype=np.float64), PROB_FLOOR))
+    y = np.asarray(right, dtype=np.float64)
+    if y.size == 0 or y.min() == y.max():
+        return 1.0, 0.0
+
+    def nll(w: np.ndarray) -> tuple[float, np.ndarray]:
+        z = w[0] * x + w[1]
+        q = 1.0 / (1.0 + np.exp(-z))
+        loss = float(np.sum(np.logaddexp(0.0, z) - y * z))
+        g = q - y
+        return loss, np.array([float(g @ x), float(g.sum())])
+
+    res = minimize(nll, np.array([1.0, 0.0]), jac=True, method="L-BFGS-B", bounds=[(0.0, None), (None, None)])
+    return float(res.x[0]), float(res.x[1])
+
+
+def doubted_uncertainty(contour_std: np.ndarray, split_belief: np.ndarray) -> np.ndarray:
+    """The ``evidence`` estimator's pixel uncertainty: the contour std over the graphs, or, where
+    larger, SplitNet's boundary probability inside the refined masks (a boundary the network
+    sees but the result does not draw), dilated like the contours."""
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * DILATION_RADIUS + 1, 2 * DILATION_RADIUS + 1))
+    return np.maximum(contour_std, cv2.dilate(np.asarray(split_belief, np.float32), k)).astype(np.float32)

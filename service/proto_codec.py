@@ -115,7 +115,8 @@ def response_message(result: RefineResult, req: DecodedRequest, extra_timings: d
         getattr(msg, name).CopyFrom(_image(e))
     for o in s["objects"]:
         msg.objects.add(id=int(o["id"]), area=int(o["area"]), bbox=[int(v) for v in o["bbox"]],
-                        confidence=float(o["confidence"]), op=str(o["op"]), uncertain=bool(o.get("uncertain", False)))
+                        confidence=float(o["confidence"]), op=str(o["op"]), uncertain=bool(o.get("uncertain", False)),
+                        doubts={str(k): float(v) for k, v in (o.get("doubts") or {}).items()})
     for k, v in s["stats"].items():
         setattr(msg.stats, k, v)
     for k, v in s["timings"].items():

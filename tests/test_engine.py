@@ -641,3 +641,65 @@ def test_add_margin_is_stricter_with_the_estimated_foreground(refiner):
     assert r.resolve_params(RefineParams(add_margin=0.05), estimated_foreground=True).add_margin == 0.05
     plain = Refiner(refiner.nets, torch.device("cpu"), "meta-test", {"margin": 0.03, "add_margin": 0.1})
     assert plain.resolve_params(RefineParams(), estimated_foreground=True).add_margin == 0.1
+
+
+# --------------------------------------------------------------------------- doubts / evidence estimator
+def test_mask_doubts_are_the_so_nets_own_outputs_for_each_mask(refiner, scene):
+    """delete = DeleteNet on the graph, merge = the best merge score of a touching pair, split =
+    the best sampled cut's score before the surface check; the belief map is SplitNet's inside the masks."""
+    from rice_engine.ops.graph_ops import DOUBT_KINDS
+
+    frame, gt = scene
+    params = refiner.resolve_params(RefineParams(threshold=0.0, **SMALL))
+    g = SegGraph.from_labels(gt, params.min_size)
+    enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"), cache=True,
+                       chunk=refiner.chunk)
+    ctx = OpContext(enc, params, None)
+    doubts, belief = ctx.mask_doubts(g)
+    assert doubts.shape == (len(g.masks), len(DOUBT_KINDS)) and ((doubts >= 0) & (doubts <= 1)).all()
+    assert np.allclose(doubts[:, 0], ctx.delete_proposals(g, None).scores)
+    merge = ctx.merge_proposals(g, None)
+    assert len(merge.payloads) >= 1
+    for k in range(len(g.masks)):
+        best = max([s for s, (i, j) in zip(merge.scores, merge.payloads) if k in (i, j)], default=0.0)
+        assert doubts[k, 2] == pytest.approx(best)
+    split = ctx.split_proposals(g, None)  # passing cuts only: never above the raw best
+    assert (split.scores <= doubts[:, 1] + 1e-12).all()
+    assert belief.shape == gt.shape and belief.dtype == np.float32
+    assert not belief[gt == 0].any() and belief.max() > 0
+    inside = [float(belief[g.labels == k + 1].max()) for k in range(len(g.masks))]
+    assert max(inside) <= 1.0
+
+
+def test_evidence_estimator_scales_confidence_by_the_doubts_and_adds_splitnets_belief(refiner, scene):
+    import dataclasses
+
+    from rice_engine.uncertainty import contour_statistics, doubted_uncertainty, estimator_graphs, object_confidence
+
+    frame, gt = scene
+    params = RefineParams(threshold=0.0, iterations=1, branch=2, **SMALL)
+    evid = Refiner(refiner.nets, torch.device("cpu"), "test-evidence",
+                   {"uncertainty": {"estimator": "evidence", "temperature": 0.1, "uncertain_below": 0.6}})
+    res = evid.refine(frame, gt, params=params, keep_tree=True)
+    graphs, w = estimator_graphs(res.tree, "evidence", 0.1)
+    best = res.tree.nodes[res.tree.best()].graph
+    _, std = contour_statistics(graphs, w)
+    assert np.allclose(res.uncertainty, doubted_uncertainty(std, res.split_belief))
+    assert (res.uncertainty >= std - 1e-6).all() and (res.uncertainty > std + 1e-3).any()
+    for o, m in zip(res.objects, best.masks):
+        assert set(o.doubts) == {"delete", "split", "merge"}
+        share = object_confidence(m, graphs, weights=w)
+        expect = share * np.prod([1 - v for v in o.doubts.values()])
+        assert o.confidence == pytest.approx(expect) and o.uncertain == (o.confidence < 0.6)
+        assert o.to_dict()["doubts"] == o.doubts
+    # the same tree under "scored": the doubts are reported, the confidence is the share alone
+    scored = Refiner(refiner.nets, torch.device("cpu"), "test-scored",
+                     {"uncertainty": {"estimator": "scored", "temperature": 0.1}})
+    res2 = scored.refine(frame, gt, params=params)
+    assert np.array_equal(res2.labels, res.labels)
+    assert [o.doubts for o in res2.objects] == [o.doubts for o in res.objects]
+    assert all(b.confidence >= a.confidence - 1e-9 for a, b in zip(res.objects, res2.objects))
+    assert any(b.confidence > a.confidence + 1e-6 for a, b in zip(res.objects, res2.objects))
+    # a deadline that cut the search leaves no time for the doubts: reported empty, not guessed
+    late = evid.refine(frame, gt, params=dataclasses.replace(params, deadline_ms=0.001, iterations=3))
+    assert late.partial and late.objects and all(o.doubts == {} for o in late.objects)

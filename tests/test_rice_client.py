@@ -116,6 +116,10 @@ def same_as_engine(out, ref, api: str) -> None:
     # the per-object confidence and the "look here" flag come through as the engine set them
     assert [o["uncertain"] for o in out.objects] == [o.uncertain for o in ref.objects], api
     assert np.allclose([o["confidence"] for o in out.objects], [o.confidence for o in ref.objects], atol=1e-6), api
+    # ... and so do the SO-Nets' doubts per object
+    for o, r in zip(out.objects, ref.objects):
+        assert set(o["doubts"]) == set(r.doubts) == {"delete", "split", "merge"}, api
+        assert np.allclose([o["doubts"][k] for k in r.doubts], list(r.doubts.values()), atol=1e-6), api
 
 
 # --------------------------------------------------------------------------- the real engine, end to end

@@ -153,8 +153,9 @@ def test_deadline_stops_the_real_search_with_a_partial_result(server) -> None:
         assert not root.partial and root.stats["expansions"] == 0
         t_root = root.timings["worker"]
         # room for a first expansion of unknown cost (later ones the engine times: it does not start
-        # one that would end past the deadline)
-        deadline_s = 5.0 * t_root + 0.2
+        # one that would end past the deadline); the whole search takes ~5 × t_root (0.87 s against
+        # t_root 0.19 s on a fast 2-core machine), so a deadline of 2 × t_root stops it on any machine
+        deadline_s = 2.0 * t_root + 0.1
         t = time.monotonic()
         out = rest.refine(params=long_search, deadline_ms=deadline_s * 1000, **kw)
         rest_s = time.monotonic() - t

@@ -2,6 +2,7 @@
 
 import cv2
 import numpy as np
+import pytest
 from skimage.segmentation import find_boundaries
 
 from rice_engine.graph import SegGraph
@@ -100,3 +101,32 @@ def test_best_threshold_separates_wrong_from_right():
     t = best_threshold([0.2, 0.3, 0.9, 0.95, 0.4], [False, False, True, True, True])
     assert 0.3 < t["below"] <= 0.4 and t["wrong_flagged"] == 1.0 and t["right_flagged"] == 0.0
     assert best_threshold([0.5, 0.6], [True, True])["below"] == 0.0  # nothing wrong: flag nothing
+
+
+def test_doubted_confidence_and_uncertainty():
+    from rice_engine.uncertainty import doubted_confidence, doubted_uncertainty
+
+    assert doubted_confidence(1.0, [0.0, 0.0, 0.0]) == 1.0
+    assert doubted_confidence(0.5, [0.5, 0.2, 0.0]) == pytest.approx(0.5 * 0.5 * 0.8)
+    assert doubted_confidence(1.0, [1.5, -1.0]) == 0.0  # clipped to probabilities
+    std = np.zeros((20, 20), np.float32)
+    std[0, 0] = 0.9
+    belief = np.zeros((20, 20), np.float32)
+    belief[10, 10] = 0.4
+    u = doubted_uncertainty(std, belief)
+    assert u[0, 0] == pytest.approx(0.9) and u[10, 10] == pytest.approx(0.4)
+    assert u[10, 10 + DILATION_RADIUS] == pytest.approx(0.4) and u[10, 11 + DILATION_RADIUS] == 0.0
+
+
+def test_fit_calibration_recovers_a_platt_map_of_ln_p_and_keeps_the_order():
+    from rice_engine.uncertainty import doubted_confidence, fit_calibration
+
+    rng = np.random.default_rng(0)
+    p = rng.uniform(1e-3, 0.5, 4000)
+    truth = 1 / (1 + np.exp(-(2.0 * np.log(p) + 4.0)))
+    right = rng.random(p.size) < truth
+    a, b = fit_calibration(p, right)
+    assert a == pytest.approx(2.0, abs=0.25) and b == pytest.approx(4.0, abs=0.6)
+    c = [doubted_confidence(x, (), (a, b)) for x in (0.01, 0.1, 0.4)]
+    assert c == sorted(c) and 0 < c[0] < c[-1] < 1
+    assert fit_calibration([0.1, 0.2], [True, True]) == (1.0, 0.0)  # one class only: nothing to fit

@@ -322,8 +322,8 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
         unc_methods = [m for m in methods if m not in ("truth", "classical")] or list(methods)
         out["uncertainty"] = run_uncertainty(refiner, frames, unc_methods, params, foreground=foreground)
         if figures_dir:
-            shipped = ("leaves" if refiner.uncertainty_estimator == "leaves"
-                       else f"scored@{refiner.uncertainty_temperature:g}")  # the checkpoint's own estimator
+            shipped = ("leaves" if refiner.uncertainty_estimator == "leaves"  # the checkpoint's own estimator
+                       else f"{refiner.uncertainty_estimator}@{refiner.uncertainty_temperature:g}")
             out["uncertainty"]["figure"] = str(reliability_figure(
                 out["uncertainty"], Path(figures_dir) / "uncertainty_reliability.png",
                 shipped if shipped in out["uncertainty"]["variants"] else None))

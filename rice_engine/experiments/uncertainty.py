@@ -6,7 +6,10 @@ For each frame and initial method, RICE refines with the sample tree kept, and e
 * ``leaves``: the paper's — contour std over the tree's leaves, confidence = share of leaves
   that keep the mask;
 * ``scored@T``: every graph SGS-Net scored (tree nodes and the children it turned down),
-  weighted by ``exp((s − s_max) / T)`` — how close the alternatives the search weighed came.
+  weighted by ``exp((s − s_max) / T)`` — how close the alternatives the search weighed came;
+* ``evidence@T``: ``scored@T`` times the SO-Nets' doubts about each refined mask (confidence ·
+  Π(1 − doubt): DeleteNet, SplitNet's best cut, the best merge), and in the map SplitNet's
+  boundary probability inside the masks where it exceeds the contour std.
 
 Checked against the ground truth:
 
@@ -29,12 +32,14 @@ import numpy as np
 from tqdm import tqdm
 
 from ..types import RefineParams
-from ..uncertainty import contour_map, contour_statistics, estimator_graphs, object_confidence
+from ..uncertainty import (contour_map, contour_statistics, doubted_confidence, doubted_uncertainty, estimator_graphs,
+                           fit_calibration, object_confidence)
 
 TOL = 3
 RIGHT_IOU = 0.75
 TEMPERATURES = (0.01, 0.03, 0.1)
-VARIANTS = ("leaves",) + tuple(f"scored@{t:g}" for t in TEMPERATURES)
+EVIDENCE = "evidence@0.1"
+VARIANTS = ("leaves",) + tuple(f"scored@{t:g}" for t in TEMPERATURES) + (EVIDENCE,)
 BINS = 10
 
 
@@ -71,13 +76,21 @@ def object_rightness(masks, gt: np.ndarray) -> list[bool]:
     return out
 
 
-def estimates(tree, variant: str) -> tuple[np.ndarray, list[float]]:
-    """(pixel uncertainty H×W, confidence per mask of the best graph) for one estimator."""
+def estimates(tree, variant: str, result=None, calibration=None) -> tuple[np.ndarray, list[float]]:
+    """(pixel uncertainty H×W, confidence per mask of the best graph) for one estimator;
+    ``evidence@T`` needs the ``RefineResult`` (its objects' doubts and its split belief) and
+    takes ``calibration`` (a, b) (None: the raw product)."""
     best = tree.nodes[tree.best()].graph
     name, _, t = variant.partition("@")
     graphs, w = estimator_graphs(tree, name, float(t or 0))
     _, unc = contour_statistics(graphs, w)
-    return unc, [object_confidence(m, graphs, weights=w) for m in best.masks]
+    conf = [object_confidence(m, graphs, weights=w) for m in best.masks]
+    if name == "evidence":
+        if result is None or result.split_belief is None:
+            raise ValueError("evidence needs the refine result with its doubts (no deadline cut)")
+        unc = doubted_uncertainty(unc, result.split_belief)
+        conf = [doubted_confidence(c, list(o.doubts.values()), calibration) for c, o in zip(conf, result.objects)]
+    return unc, conf
 
 
 def reliability(conf: Sequence[float], right: Sequence[bool], bins: int = BINS) -> dict[str, Any]:
@@ -118,6 +131,8 @@ def run_uncertainty(refiner, frames, methods: Sequence[str], params: RefineParam
     from .paper import engine_view, frame_foreground, initial_segmentation
 
     acc = {v: {"pix_pos": [], "pix_neg": [], "obj_conf": [], "obj_right": []} for v in VARIANTS}
+    calibration = getattr(refiner, "uncertainty_calibration", None)  # the checkpoint's, for "evidence"
+    raw_evidence: list[float] = []  # the uncalibrated products, to fit a calibration on this data
     per_method: dict[str, dict[str, Any]] = {}
     leaves, weighed, times = [], [], []
     bar = tqdm(total=len(methods) * len(frames), desc="uncertainty", unit="frame")
@@ -133,8 +148,9 @@ def run_uncertainty(refiner, frames, methods: Sequence[str], params: RefineParam
             weighed.append(len(tree.nodes) + len(tree.rejected))
             pos, neg = boundary_error_pixels(res.labels, gt)
             right = object_rightness(tree.nodes[tree.best()].graph.masks, gt)
+            raw_evidence += estimates(tree, EVIDENCE, res)[1]
             for v in VARIANTS:
-                unc, conf = estimates(tree, v)
+                unc, conf = estimates(tree, v, res, calibration)
                 for a in (acc[v], m_acc[v]):
                     a["pix_pos"].append(unc[pos])
                     a["pix_neg"].append(unc[neg])
@@ -146,6 +162,11 @@ def run_uncertainty(refiner, frames, methods: Sequence[str], params: RefineParam
     pooled = {v: {**_aurocs(acc[v], auroc), "reliability": reliability(acc[v]["obj_conf"], acc[v]["obj_right"]),
                   "threshold": best_threshold(acc[v]["obj_conf"], acc[v]["obj_right"])}
               for v in VARIANTS}
+    right = acc[EVIDENCE]["obj_right"]
+    fit = fit_calibration(raw_evidence, right)
+    pooled[EVIDENCE]["calibration"] = list(calibration) if calibration else None
+    pooled[EVIDENCE]["calibration_fit"] = {
+        "a_b": list(fit), "threshold": best_threshold([doubted_confidence(p, (), fit) for p in raw_evidence], right)}
     return {"variants": pooled, "per_method": per_method, "frames": len(frames), "methods": list(methods),
             "mean_leaves": float(np.mean(leaves)), "mean_weighed_graphs": float(np.mean(weighed)),
             "sec_per_frame": float(np.mean(times)), "seed": seed}
@@ -175,6 +196,14 @@ def markdown_uncertainty(r: dict[str, Any]) -> list[str]:
                      f"{x['objects'][0]} / {x['objects'][1]} | {x['reliability']['ece']:.3f} | "
                      f"< {t.get('below', 0):.2f} ({100 * t.get('wrong_flagged', 0):.0f} % / "
                      f"{100 * t.get('right_flagged', 0):.0f} %) |")
+    ev = r["variants"].get(EVIDENCE, {})
+    if ev.get("calibration_fit"):
+        fit = ev["calibration_fit"]
+        a, b = fit["a_b"]
+        t = fit["threshold"]
+        lines += ["", f"{EVIDENCE} confidence: calibration used {ev.get('calibration')}; fitted on these frames "
+                      f"sigmoid({a:.3f} · ln p + {b:.3f}), with it the best 'look here' threshold < {t['below']:.2f} "
+                      f"({100 * t['wrong_flagged']:.0f} % / {100 * t['right_flagged']:.0f} %)"]
     lines += ["", "Per initial method (pixel / object AUROC):", "",
               "| method | " + " | ".join(r["variants"]) + " |", "| --- |" + " --- |" * len(r["variants"])]
     for m, per in r["per_method"].items():

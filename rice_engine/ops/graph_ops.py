@@ -45,8 +45,23 @@ class Proposals:
                          self.alternatives)
 
 
+# what ``OpContext.mask_doubts`` reports per mask, in its column order: the op that would change it
+DOUBT_KINDS = ("delete", "split", "merge")
+
+
 def _mask_seed(seed: int, key: bytes) -> np.random.Generator:
     return np.random.default_rng([seed & (2**63 - 1), int.from_bytes(key[:8], "little")])
+
+
+def crop_to_mask(crop: np.ndarray, box: tuple[float, float, float, float], mask: Mask) -> np.ndarray:
+    """A crop-resolution map (``[s, s]`` over ``box`` = x0, y0, x1, y1) read at every pixel of
+    ``mask``'s box (nearest crop cell; the caller masks with ``mask.bits``)."""
+    s = crop.shape[0]
+    bx0, by0, bx1, by1 = box
+    y0, x0, y1, x1 = mask.box
+    ci = np.clip(np.floor((np.arange(y0, y1) + 0.5 - by0) * s / (by1 - by0)).astype(np.int64), 0, s - 1)
+    cj = np.clip(np.floor((np.arange(x0, x1) + 0.5 - bx0) * s / (bx1 - bx0)).astype(np.int64), 0, s - 1)
+    return crop[ci[:, None], cj[None, :]]
 
 
 def upsample_pieces(crop_labels: np.ndarray, box: tuple[float, float, float, float], mask: Mask,
@@ -57,12 +72,7 @@ def upsample_pieces(crop_labels: np.ndarray, box: tuple[float, float, float, flo
     nearest labelled pixel. Pieces under ``min_size`` px are dropped (the caller leaves their
     pixels as background). None unless ≥ 2 pieces survive.
     """
-    s = crop_labels.shape[0]
-    bx0, by0, bx1, by1 = box
-    y0, x0, y1, x1 = mask.box
-    ci = np.clip(np.floor((np.arange(y0, y1) + 0.5 - by0) * s / (by1 - by0)).astype(np.int64), 0, s - 1)
-    cj = np.clip(np.floor((np.arange(x0, x1) + 0.5 - bx0) * s / (bx1 - bx0)).astype(np.int64), 0, s - 1)
-    lab = crop_labels[ci[:, None], cj[None, :]].astype(np.int32)
+    lab = crop_to_mask(crop_labels, box, mask).astype(np.int32)
     lab[~mask.bits] = 0
     labelled = lab > 0
     if not labelled.any():
@@ -95,6 +105,8 @@ class OpContext:
         # mask key → (score of the best cut, its pieces, the pieces of alternative cuts) or None
         self.split_cache: dict[bytes, Optional[tuple[float, list[Mask], list[list[Mask]]]]] = {}
         self.add_cache: dict[bytes, tuple[list[Mask], SegGraph]] = {}
+        # mask key → the best SplitNet score of any cut sampled for it, before the surface check
+        self.split_raw: dict[bytes, float] = {}
         self.delete_calls = 0
 
     # ----------------------------------------------------------------- split
@@ -112,8 +124,10 @@ class OpContext:
                 e = store[it.key]
                 t = time.perf_counter()
                 cuts = []  # (score, pieces) of every cut that passes the checks, best first
-                for prop in sample_splits(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key),
-                                          pool=self.params.split_pool):
+                props = sample_splits(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key),
+                                      pool=self.params.split_pool)
+                self.split_raw[m.key] = max((prop.score for prop in props), default=0.0)
+                for prop in props:
                     pieces = upsample_pieces(prop.cut_labels, it.box, m, self.params.min_size)
                     if pieces and self.params.min_cut_step:
                         step = self.cut_step(m, pieces)
@@ -143,6 +157,42 @@ class OpContext:
             py0, px0, py1, px1 = piece.box
             canvas[py0 - r0:py1 - r0, px0 - c0:px1 - c0] |= piece.bits
         return cut_discontinuity(self.enc.xyz[r0:r1, c0:c1], sa, sb, band=band)
+
+    # ----------------------------------------------------------------- doubts
+    def mask_doubts(self, g: SegGraph) -> tuple[np.ndarray, np.ndarray]:
+        """What the SO-Nets doubt about each mask of ``g``, and where SplitNet sees a boundary.
+
+        Returns ``(doubts, split_belief)``: ``doubts`` float[n, 3], per mask DeleteNet's
+        p(not an object), the best SplitNet score of a cut through it (before the surface check:
+        a cut the check turns down is still a doubt) and the highest merge score with a touching
+        mask (``DOUBT_KINDS`` order); ``split_belief`` float32 H×W, SplitNet's boundary
+        probability inside each mask (0 elsewhere). Mostly cache hits after a search in cached mode.
+        """
+        enc = self.enc
+        n = len(g.masks)
+        doubts = np.zeros((n, len(DOUBT_KINDS)))
+        belief = np.zeros(enc.hw, np.float32)
+        if not n:
+            return doubts, belief
+        scope = enc.new_scope()
+        doubts[:, 0] = self._delete_probs(list(g.masks), g, scope)
+        merge = self.merge_proposals(g, scope)
+        for sc, (i, j) in zip(merge.scores, merge.payloads):
+            doubts[i, 2] = max(doubts[i, 2], sc)
+            doubts[j, 2] = max(doubts[j, 2], sc)
+        items = [enc.mask_item(m, True) for m in g.masks]
+        store = enc.ensure(items, scope)
+        for k, (m, it) in enumerate(zip(g.masks, items)):
+            e = store[it.key]
+            if m.key not in self.split_raw:
+                props = sample_splits(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key),
+                                      pool=self.params.split_pool)
+                self.split_raw[m.key] = max((prop.score for prop in props), default=0.0)
+            doubts[k, 1] = self.split_raw[m.key]
+            y0, x0, y1, x1 = m.box
+            local = np.where(m.bits, crop_to_mask(e.split, it.box, m), 0.0).astype(np.float32)
+            np.maximum(belief[y0:y1, x0:x1], local, out=belief[y0:y1, x0:x1])
+        return doubts, belief
 
     # ----------------------------------------------------------------- merge
     def merge_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:

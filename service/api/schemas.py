@@ -27,6 +27,10 @@ class ObjectOut(BaseModel):
     op: str = Field(description="initial, split, merge or add")
     uncertain: bool = Field(False, description="on the \"look here\" list: confidence below the checkpoint's "
                                                "threshold")
+    doubts: dict[str, float] = Field(default_factory=dict, description="the SO-Nets' doubts about this mask, each "
+                                     "the probability that the op would fix it: delete (not an object), split (two "
+                                     "objects or more), merge (part of a touching mask)",
+                                     examples=[{"delete": 0.02, "split": 0.41, "merge": 0.05}])
 
 
 class RefineResponseJSON(BaseModel):

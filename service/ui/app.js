@@ -396,6 +396,9 @@
       const i = y * view.w + x, id = view.refined[i];
       const o = view.objects.find((ob) => ob.id === id);
       let text = `x ${x}, y ${y}: ` + (o ? `object ${id}, ${o.area} px, confidence ${o.confidence.toFixed(2)}, ${o.op}` : "background");
+      if (o && o.doubts && Object.keys(o.doubts).length) {
+        text += " (doubts: " + Object.entries(o.doubts).map(([k, v]) => `${k} ${v.toFixed(2)}`).join(", ") + ")";
+      }
       if (view.uncertainty) text += ` · uncertainty ${(view.uncertainty[i] / 255).toFixed(2)}`;
       $("#hover").textContent = text;
     });

@@ -35,7 +35,7 @@ class RefineOutput:
     labels: Optional[np.ndarray]  # uint16 H×W, ids 1..N
     uncertainty: Optional[np.ndarray] = None  # float32 H×W in [0, 1]
     contour_mean: Optional[np.ndarray] = None  # float32 H×W
-    objects: list[dict[str, Any]] = field(default_factory=list)  # id, area, bbox, confidence, op, uncertain
+    objects: list[dict[str, Any]] = field(default_factory=list)  # id, area, bbox, confidence, op, uncertain, doubts
     num_objects: int = 0
     score: float = 0.0
     stats: dict[str, Any] = field(default_factory=dict)
@@ -293,7 +293,7 @@ def output_from_message(msg: Any) -> RefineOutput:
         uncertainty=_float_map(unc) if unc is not None else None,
         contour_mean=_float_map(cm) if cm is not None else None,
         objects=[{"id": o.id, "area": o.area, "bbox": list(o.bbox), "confidence": o.confidence, "op": o.op,
-                  "uncertain": o.uncertain}
+                  "uncertain": o.uncertain, "doubts": dict(o.doubts)}
                  for o in msg.objects],
         num_objects=msg.num_objects, score=msg.score,
         stats=MessageToDict(msg.stats, preserving_proto_field_name=True, always_print_fields_with_no_presence=True),

@@ -135,20 +135,29 @@ class RefineRequest(_message.Message):
     def __init__(self, request_id: _Optional[str] = ..., rgb: _Optional[_Union[Image, _Mapping]] = ..., depth: _Optional[_Union[Image, _Mapping]] = ..., xyz: _Optional[_Union[Image, _Mapping]] = ..., initial: _Optional[_Union[Image, _Mapping]] = ..., foreground: _Optional[_Union[Image, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ..., tree: _Optional[_Union[TreeParams, _Mapping]] = ..., budget: _Optional[_Union[Budget, _Mapping]] = ..., seed: _Optional[int] = ..., outputs: _Optional[_Union[OutputOptions, _Mapping]] = ...) -> None: ...
 
 class ObjectInfo(_message.Message):
-    __slots__ = ("id", "area", "bbox", "confidence", "op", "uncertain")
+    __slots__ = ("id", "area", "bbox", "confidence", "op", "uncertain", "doubts")
+    class DoubtsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
     ID_FIELD_NUMBER: _ClassVar[int]
     AREA_FIELD_NUMBER: _ClassVar[int]
     BBOX_FIELD_NUMBER: _ClassVar[int]
     CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     OP_FIELD_NUMBER: _ClassVar[int]
     UNCERTAIN_FIELD_NUMBER: _ClassVar[int]
+    DOUBTS_FIELD_NUMBER: _ClassVar[int]
     id: int
     area: int
     bbox: _containers.RepeatedScalarFieldContainer[int]
     confidence: float
     op: str
     uncertain: bool
-    def __init__(self, id: _Optional[int] = ..., area: _Optional[int] = ..., bbox: _Optional[_Iterable[int]] = ..., confidence: _Optional[float] = ..., op: _Optional[str] = ..., uncertain: _Optional[bool] = ...) -> None: ...
+    doubts: _containers.ScalarMap[str, float]
+    def __init__(self, id: _Optional[int] = ..., area: _Optional[int] = ..., bbox: _Optional[_Iterable[int]] = ..., confidence: _Optional[float] = ..., op: _Optional[str] = ..., uncertain: _Optional[bool] = ..., doubts: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class TreeStats(_message.Message):
     __slots__ = ("graphs", "nodes", "edges", "expansions", "accepted", "rejected", "failed", "leaves", "depth", "budget_exhausted", "cache_hits", "cache_misses")
