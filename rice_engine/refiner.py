@@ -164,16 +164,16 @@ class Refiner:
         best = tree.nodes[tree.best(params.use_sgs)]
         late = deadline is not None and time.perf_counter() >= deadline
         if tree.partial or late:  # no time left for the doubts: the estimator falls back to "scored"
-            doubts, split_belief = None, None
+            doubts, doubt_map = None, None
         else:
-            doubts, split_belief = ctx.mask_doubts(best.graph)
+            doubts, doubt_map = ctx.mask_doubts(best.graph)
         timings["doubts"] = time.perf_counter() - t
         t = time.perf_counter()
         graphs, weights = self._uncertainty_graphs(tree)
         contour_mean, uncertainty = contour_statistics(graphs, weights)
         evidence = self.uncertainty_estimator == "evidence" and doubts is not None
         if evidence:
-            uncertainty = doubted_uncertainty(uncertainty, split_belief)
+            uncertainty = doubted_uncertainty(uncertainty, doubt_map)
         labels = np.zeros(hw, dtype=np.uint16)
         objects: list[ObjectInfo] = []
         for i, m in enumerate(best.graph.masks, start=1):
@@ -197,7 +197,7 @@ class Refiner:
         return RefineResult(labels=labels, uncertainty=uncertainty, contour_mean=contour_mean, objects=objects,
                             score=best.score, stats=tree.stats, timings=timings, partial=tree.partial,
                             notes=notes, model_version=self.version, tree=tree if keep_tree else None,
-                            split_belief=split_belief)
+                            doubt_map=doubt_map)
 
     # ------------------------------------------------------------------ score
     def score(self, frame: Frame, labels: np.ndarray, foreground: Optional[np.ndarray] = None) -> float:

@@ -399,8 +399,9 @@ class RefineResult:
     notes: list[str] = field(default_factory=list)
     model_version: str = ""
     tree: Any = field(default=None, repr=False, compare=False)  # the SampleTree, with keep_tree=True
-    # float32 H×W: SplitNet's boundary probability inside each refined mask (0 elsewhere)
-    split_belief: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
+    # float32 H×W, where the SO-Nets doubt the result: SplitNet's boundary probability inside each
+    # refined mask, DeleteNet's p(object) on the foreground no mask covers (the Add op's candidates)
+    doubt_map: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
 
     def summary(self) -> dict[str, Any]:
         """Everything but the arrays, JSON-ready."""

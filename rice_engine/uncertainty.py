@@ -133,9 +133,10 @@ def fit_calibration(raw: Sequence[float], right: Sequence[bool]) -> tuple[float,
     return float(res.x[0]), float(res.x[1])
 
 
-def doubted_uncertainty(contour_std: np.ndarray, split_belief: np.ndarray) -> np.ndarray:
+def doubted_uncertainty(contour_std: np.ndarray, doubt_map: np.ndarray) -> np.ndarray:
     """The ``evidence`` estimator's pixel uncertainty: the contour std over the graphs, or, where
-    larger, SplitNet's boundary probability inside the refined masks (a boundary the network
-    sees but the result does not draw), dilated like the contours."""
+    larger, the SO-Nets' doubt map (``OpContext.mask_doubts``: SplitNet's boundary probability
+    inside the refined masks, a boundary the network sees but the result does not draw; the Add
+    op's p(object) on uncovered foreground, an object the result lacks), dilated like the contours."""
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * DILATION_RADIUS + 1, 2 * DILATION_RADIUS + 1))
-    return np.maximum(contour_std, cv2.dilate(np.asarray(split_belief, np.float32), k)).astype(np.float32)
+    return np.maximum(contour_std, cv2.dilate(np.asarray(doubt_map, np.float32), k)).astype(np.float32)

@@ -646,7 +646,7 @@ def test_add_margin_is_stricter_with_the_estimated_foreground(refiner):
 # --------------------------------------------------------------------------- doubts / evidence estimator
 def test_mask_doubts_are_the_so_nets_own_outputs_for_each_mask(refiner, scene):
     """delete = DeleteNet on the graph, merge = the best merge score of a touching pair, split =
-    the best sampled cut's score before the surface check; the belief map is SplitNet's inside the masks."""
+    the best sampled cut's score before the surface check; the doubt map is SplitNet's inside the masks."""
     from rice_engine.ops.graph_ops import DOUBT_KINDS
 
     frame, gt = scene
@@ -669,6 +669,20 @@ def test_mask_doubts_are_the_so_nets_own_outputs_for_each_mask(refiner, scene):
     assert not belief[gt == 0].any() and belief.max() > 0
     inside = [float(belief[g.labels == k + 1].max()) for k in range(len(g.masks))]
     assert max(inside) <= 1.0
+    # with a foreground, the uncovered part of it that the Add op would offer carries DeleteNet's
+    # p(object): drop one object from the graph and its region is doubted with the add score
+    missing = max(g.masks, key=lambda m: m.area)
+    g2 = g.replace([m for m in g.masks if m is not missing])
+    ctx2 = OpContext(enc, params, gt > 0)
+    _, belief2 = ctx2.mask_doubts(g2)
+    add = ctx2.add_proposals(g2, None)
+    assert len(add.payloads) >= 1
+    for cand, p_obj in zip(add.payloads, add.scores):
+        region = np.zeros(gt.shape, bool)
+        cand.paint(region, True)
+        assert np.allclose(belief2[region], p_obj)
+    assert np.count_nonzero(belief2[g.labels == g.masks.index(missing) + 1]) > 0.5 * missing.area
+    assert np.array_equal(belief2[g2.labels > 0], belief[g2.labels > 0])  # the masks' part is unchanged
 
 
 def test_evidence_estimator_scales_confidence_by_the_doubts_and_adds_splitnets_belief(refiner, scene):
@@ -684,7 +698,7 @@ def test_evidence_estimator_scales_confidence_by_the_doubts_and_adds_splitnets_b
     graphs, w = estimator_graphs(res.tree, "evidence", 0.1)
     best = res.tree.nodes[res.tree.best()].graph
     _, std = contour_statistics(graphs, w)
-    assert np.allclose(res.uncertainty, doubted_uncertainty(std, res.split_belief))
+    assert np.allclose(res.uncertainty, doubted_uncertainty(std, res.doubt_map))
     assert (res.uncertainty >= std - 1e-6).all() and (res.uncertainty > std + 1e-3).any()
     for o, m in zip(res.objects, best.masks):
         assert set(o.doubts) == {"delete", "split", "merge"}

@@ -8,8 +8,9 @@ For each frame and initial method, RICE refines with the sample tree kept, and e
 * ``scored@T``: every graph SGS-Net scored (tree nodes and the children it turned down),
   weighted by ``exp((s − s_max) / T)`` — how close the alternatives the search weighed came;
 * ``evidence@T``: ``scored@T`` times the SO-Nets' doubts about each refined mask (confidence ·
-  Π(1 − doubt): DeleteNet, SplitNet's best cut, the best merge), and in the map SplitNet's
-  boundary probability inside the masks where it exceeds the contour std.
+  Π(1 − doubt): DeleteNet, SplitNet's best cut, the best merge), and in the map the doubt map
+  (SplitNet's boundary probability inside the masks, the Add op's object probability on the
+  foreground no mask covers) where it exceeds the contour std.
 
 Checked against the ground truth:
 
@@ -78,7 +79,7 @@ def object_rightness(masks, gt: np.ndarray) -> list[bool]:
 
 def estimates(tree, variant: str, result=None, calibration=None) -> tuple[np.ndarray, list[float]]:
     """(pixel uncertainty H×W, confidence per mask of the best graph) for one estimator;
-    ``evidence@T`` needs the ``RefineResult`` (its objects' doubts and its split belief) and
+    ``evidence@T`` needs the ``RefineResult`` (its objects' doubts and its doubt map) and
     takes ``calibration`` (a, b) (None: the raw product)."""
     best = tree.nodes[tree.best()].graph
     name, _, t = variant.partition("@")
@@ -86,9 +87,9 @@ def estimates(tree, variant: str, result=None, calibration=None) -> tuple[np.nda
     _, unc = contour_statistics(graphs, w)
     conf = [object_confidence(m, graphs, weights=w) for m in best.masks]
     if name == "evidence":
-        if result is None or result.split_belief is None:
+        if result is None or result.doubt_map is None:
             raise ValueError("evidence needs the refine result with its doubts (no deadline cut)")
-        unc = doubted_uncertainty(unc, result.split_belief)
+        unc = doubted_uncertainty(unc, result.doubt_map)
         conf = [doubted_confidence(c, list(o.doubts.values()), calibration) for c, o in zip(conf, result.objects)]
     return unc, conf
 

@@ -124,10 +124,7 @@ class OpContext:
                 e = store[it.key]
                 t = time.perf_counter()
                 cuts = []  # (score, pieces) of every cut that passes the checks, best first
-                props = sample_splits(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key),
-                                      pool=self.params.split_pool)
-                self.split_raw[m.key] = max((prop.score for prop in props), default=0.0)
-                for prop in props:
+                for prop in self._sample_cuts(m, it.mask, e.split):
                     pieces = upsample_pieces(prop.cut_labels, it.box, m, self.params.min_size)
                     if pieces and self.params.min_cut_step:
                         step = self.cut_step(m, pieces)
@@ -142,6 +139,14 @@ class OpContext:
             if cached is not None:
                 scores[i], payloads[i], alternatives[i] = cached
         return Proposals("split", scores, payloads, alternatives)
+
+    def _sample_cuts(self, m: Mask, crop: np.ndarray, split_map: np.ndarray) -> list:
+        """``sample_splits`` for mask ``m`` (its crop and SplitNet map), seeded by its content; the
+        best score of the cuts is remembered in ``split_raw`` (before any check)."""
+        props = sample_splits(crop > 0.5, split_map, _mask_seed(self.params.seed, m.key),
+                              pool=self.params.split_pool)
+        self.split_raw[m.key] = max((prop.score for prop in props), default=0.0)
+        return props
 
     def cut_step(self, m: Mask, pieces: list[Mask], band: int = 6) -> Optional[float]:
         """``geometry.cut_discontinuity`` between the two largest pieces of a split of ``m``."""
@@ -160,39 +165,46 @@ class OpContext:
 
     # ----------------------------------------------------------------- doubts
     def mask_doubts(self, g: SegGraph) -> tuple[np.ndarray, np.ndarray]:
-        """What the SO-Nets doubt about each mask of ``g``, and where SplitNet sees a boundary.
+        """What the SO-Nets doubt about each mask of ``g``, and where they doubt the segmentation.
 
-        Returns ``(doubts, split_belief)``: ``doubts`` float[n, 3], per mask DeleteNet's
+        Returns ``(doubts, doubt_map)``: ``doubts`` float[n, 3], per mask DeleteNet's
         p(not an object), the best SplitNet score of a cut through it (before the surface check:
         a cut the check turns down is still a doubt) and the highest merge score with a touching
-        mask (``DOUBT_KINDS`` order); ``split_belief`` float32 H×W, SplitNet's boundary
-        probability inside each mask (0 elsewhere). Mostly cache hits after a search in cached mode.
+        mask (``DOUBT_KINDS`` order); ``doubt_map`` float32 H×W, SplitNet's boundary probability
+        inside each mask and, on each of the Add op's candidates (foreground no mask covers, wide
+        enough to be an object), DeleteNet's p(object): a boundary or an object the result lacks.
+        Mostly cache hits after a search in cached mode.
         """
         enc = self.enc
         n = len(g.masks)
         doubts = np.zeros((n, len(DOUBT_KINDS)))
         belief = np.zeros(enc.hw, np.float32)
-        if not n:
-            return doubts, belief
         scope = enc.new_scope()
-        doubts[:, 0] = self._delete_probs(list(g.masks), g, scope)
-        merge = self.merge_proposals(g, scope)
-        for sc, (i, j) in zip(merge.scores, merge.payloads):
-            doubts[i, 2] = max(doubts[i, 2], sc)
-            doubts[j, 2] = max(doubts[j, 2], sc)
-        items = [enc.mask_item(m, True) for m in g.masks]
-        store = enc.ensure(items, scope)
-        for k, (m, it) in enumerate(zip(g.masks, items)):
-            e = store[it.key]
-            if m.key not in self.split_raw:
-                props = sample_splits(it.mask > 0.5, e.split, _mask_seed(self.params.seed, m.key),
-                                      pool=self.params.split_pool)
-                self.split_raw[m.key] = max((prop.score for prop in props), default=0.0)
-            doubts[k, 1] = self.split_raw[m.key]
-            y0, x0, y1, x1 = m.box
-            local = np.where(m.bits, crop_to_mask(e.split, it.box, m), 0.0).astype(np.float32)
-            np.maximum(belief[y0:y1, x0:x1], local, out=belief[y0:y1, x0:x1])
+        if n:
+            doubts[:, 0] = self._delete_probs(list(g.masks), g, scope)
+            merge = self.merge_proposals(g, scope)
+            for sc, (i, j) in zip(merge.scores, merge.payloads):
+                doubts[i, 2] = max(doubts[i, 2], sc)
+                doubts[j, 2] = max(doubts[j, 2], sc)
+            items = [enc.mask_item(m, True) for m in g.masks]
+            store = enc.ensure(items, scope)
+            for k, (m, it) in enumerate(zip(g.masks, items)):
+                e = store[it.key]
+                if m.key not in self.split_raw:
+                    self._sample_cuts(m, it.mask, e.split)
+                doubts[k, 1] = self.split_raw[m.key]
+                self._paint_max(belief, m, crop_to_mask(e.split, it.box, m))
+        add = self.add_proposals(g, scope)  # empty without a foreground
+        for cand, p_obj in zip(add.payloads, add.scores):
+            self._paint_max(belief, cand, p_obj)
         return doubts, belief
+
+    @staticmethod
+    def _paint_max(canvas: np.ndarray, m: Mask, value) -> None:
+        """canvas = max(canvas, value) on the pixels of ``m`` (``value``: a scalar or an array over its box)."""
+        y0, x0, y1, x1 = m.box
+        region = canvas[y0:y1, x0:x1]
+        np.maximum(region, np.where(m.bits, np.asarray(value, np.float32), np.float32(0)), out=region)
 
     # ----------------------------------------------------------------- merge
     def merge_proposals(self, g: SegGraph, scope: Optional[dict]) -> Proposals:
