@@ -67,8 +67,8 @@ class Refiner:
         self.default_min_cut_step = float(self.meta.get("min_cut_step", 0.0))
         # how the tree becomes uncertainty: "leaves" (the paper: contours over the leaves),
         # "scored" (every graph SGS-Net weighed, softmax(score / temperature)) or "evidence"
-        # (scored, times the SO-Nets' doubts about each mask; SplitNet's boundary belief in the
-        # map); an object is on the "look here" list when its confidence is below
+        # (scored, times the SO-Nets' doubts about each mask; their doubt map in the pixel map);
+        # an object is on the "look here" list when its confidence is below
         # ``uncertain_below`` (model card)
         unc = dict(self.meta.get("uncertainty") or {})
         self.uncertainty_estimator = str(unc.get("estimator", "leaves"))
@@ -190,6 +190,9 @@ class Refiner:
         timings["total"] = time.perf_counter() - t0
         if tree.partial:
             notes.append("stopped early (deadline or cancellation): best graph found so far")
+        if doubts is None and self.uncertainty_estimator == "evidence":
+            notes.append("no time left for the SO-Nets' doubts: confidences and uncertainty are the search's "
+                         "alone (estimator 'scored'), objects carry no doubts")
         if n_in == 0:
             notes.append("the initial segmentation was empty (every pixel 0) and nothing was added"
                          if not objects else f"the initial segmentation was empty; {len(objects)} objects "

@@ -93,6 +93,9 @@ def weighed_graphs(tree) -> tuple[list[SegGraph], list[float]]:
     return [n.graph for n in nodes], [float(n.score) for n in nodes]
 
 
+PROB_FLOOR = 1e-6  # ln p of the calibration is taken at ≥ this
+
+
 def doubted_confidence(share: float, doubts: Sequence[float],
                        calibration: Optional[Sequence[float]] = None) -> float:
     """The ``evidence`` estimator's object confidence: the (weighted) share of the graphs that
@@ -109,12 +112,9 @@ def doubted_confidence(share: float, doubts: Sequence[float],
     return float(1.0 / (1.0 + np.exp(-(a * np.log(max(p, PROB_FLOOR)) + b))))
 
 
-PROB_FLOOR = 1e-6  # ln p of the calibration is taken at ≥ this
-
-
 def fit_calibration(raw: Sequence[float], right: Sequence[bool]) -> tuple[float, float]:
     """(a, b) of sigmoid(a · ln p + b) that maximise the likelihood of ``right`` (Platt scaling of
-    ln p, by scipy's BFGS; a ≥ 0 keeps the order). (1, 0)-like defaults when one class is empty."""
+    ln p, by scipy's L-BFGS-B; a ≥ 0 keeps the order); (1, 0) when one class is empty."""
     from scipy.optimize import minimize
 
     x = np.log(np.maximum(np.asarray(raw, dtype=np.float64), PROB_FLOOR))

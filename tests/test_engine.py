@@ -717,3 +717,4 @@ def test_evidence_estimator_scales_confidence_by_the_doubts_and_adds_splitnets_b
     # a deadline that cut the search leaves no time for the doubts: reported empty, not guessed
     late = evid.refine(frame, gt, params=dataclasses.replace(params, deadline_ms=0.001, iterations=3))
     assert late.partial and late.objects and all(o.doubts == {} for o in late.objects)
+    assert any("no time left for the SO-Nets' doubts" in n for n in late.notes)
