@@ -77,10 +77,10 @@ def object_rightness(masks, gt: np.ndarray) -> list[bool]:
     return out
 
 
-def estimates(tree, variant: str, result=None, calibration=None) -> tuple[np.ndarray, list[float]]:
+def estimates(tree, variant: str, result=None) -> tuple[np.ndarray, list[float]]:
     """(pixel uncertainty H×W, confidence per mask of the best graph) for one estimator;
-    ``evidence@T`` needs the ``RefineResult`` (its objects' doubts and its doubt map) and
-    takes ``calibration`` (a, b) (None: the raw product)."""
+    ``evidence@T`` needs the ``RefineResult`` (its objects' doubts and its doubt map) and gives
+    the uncalibrated product (``doubted_confidence(p, (), calibration)`` calibrates it)."""
     best = tree.nodes[tree.best()].graph
     name, _, t = variant.partition("@")
     graphs, w = estimator_graphs(tree, name, float(t or 0))
@@ -90,7 +90,7 @@ def estimates(tree, variant: str, result=None, calibration=None) -> tuple[np.nda
         if result is None or result.doubt_map is None:
             raise ValueError("evidence needs the refine result with its doubts (no deadline cut)")
         unc = doubted_uncertainty(unc, result.doubt_map)
-        conf = [doubted_confidence(c, list(o.doubts.values()), calibration) for c, o in zip(conf, result.objects)]
+        conf = [doubted_confidence(c, list(o.doubts.values())) for c, o in zip(conf, result.objects)]
     return unc, conf
 
 
@@ -149,9 +149,11 @@ def run_uncertainty(refiner, frames, methods: Sequence[str], params: RefineParam
             weighed.append(len(tree.nodes) + len(tree.rejected))
             pos, neg = boundary_error_pixels(res.labels, gt)
             right = object_rightness(tree.nodes[tree.best()].graph.masks, gt)
-            raw_evidence += estimates(tree, EVIDENCE, res)[1]
             for v in VARIANTS:
-                unc, conf = estimates(tree, v, res, calibration)
+                unc, conf = estimates(tree, v, res)
+                if v == EVIDENCE:  # the raw products, then the checkpoint's calibration of them
+                    raw_evidence += conf
+                    conf = [doubted_confidence(p, (), calibration) for p in conf]
                 for a in (acc[v], m_acc[v]):
                     a["pix_pos"].append(unc[pos])
                     a["pix_neg"].append(unc[neg])
