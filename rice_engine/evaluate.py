@@ -269,6 +269,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the margin for children of the Add op (default: the checkpoint's)")
     g.add_argument("--min-cut-step", type=float, default=None,
                    help="metres: a split needs this surface step along its cut (default: the checkpoint's; 0 = off)")
+    g.add_argument("--foreground-gate", type=float, default=RefineParams.foreground_gate,
+                   help="with --foreground labels: initial masks with less than this share in the foreground are "
+                        f"dropped as background (default {RefineParams.foreground_gate}; 0 = off)")
     g.add_argument("--split-pool", type=int, default=1,
                    help="alternative cuts kept per mask (default 1: SplitNet's best cut only)")
     p.set_defaults(func=_run)
@@ -288,7 +291,8 @@ def _run_experiments(args: argparse.Namespace) -> int:
                           seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=args.figures_dir,
                           foreground=args.foreground,
                           params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
-                                              min_cut_step=args.min_cut_step, split_pool=args.split_pool))
+                                              min_cut_step=args.min_cut_step, split_pool=args.split_pool,
+                                              foreground_gate=args.foreground_gate))
     md = markdown(out)
     print(md)
     if args.json is not None:

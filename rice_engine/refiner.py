@@ -45,6 +45,18 @@ def resolve_device(device: str = "auto") -> torch.device:
     return dev
 
 
+def gate_by_foreground(graph: SegGraph, foreground: np.ndarray, share: float) -> tuple[SegGraph, int]:
+    """``graph`` without the masks that have less than ``share`` of their pixels in ``foreground``
+    (bool H×W), and how many were dropped."""
+    kept = []
+    for m in graph.masks:
+        y0, x0, y1, x1 = m.box
+        if np.count_nonzero(m.bits & foreground[y0:y1, x0:x1]) >= share * m.area:
+            kept.append(m)
+    gone = len(graph.masks) - len(kept)
+    return (graph.replace(kept) if gone else graph), gone
+
+
 class Refiner:
     def __init__(self, nets: RiceNets, device: torch.device, version: str, meta: Optional[dict] = None):
         self.nets = nets.to(device).eval()
@@ -138,18 +150,24 @@ class Refiner:
         timings: dict[str, float] = {}
 
         t = time.perf_counter()
+        given_foreground = foreground is not None
         if foreground is None and "add" in params.ops:
             foreground = self._estimate_foreground(xyz, valid)
         timings["foreground"] = time.perf_counter() - t
 
         t = time.perf_counter()
         root = SegGraph.from_labels(initial, params.min_size, self.config.edge_distance)
-        timings["graph"] = time.perf_counter() - t
         notes: list[str] = []
         n_in = int(np.count_nonzero(np.unique(initial)))
         if len(root.masks) < n_in:
             notes.append(f"{n_in - len(root.masks)} of {n_in} initial masks are smaller than "
                          f"params.min_size={params.min_size} px and were dropped")
+        if given_foreground and params.foreground_gate > 0:
+            root, gated = gate_by_foreground(root, foreground, params.foreground_gate)
+            if gated:
+                notes.append(f"{gated} of {n_in} initial masks have less than {params.foreground_gate:.0%} of their "
+                             f"pixels in the given foreground (params.foreground_gate) and were dropped as background")
+        timings["graph"] = time.perf_counter() - t
 
         enc = FrameEncoder(self.nets, frame.rgb, xyz, device=self._device, cache=params.cache, chunk=self.chunk)
         timings["backbone"] = enc.backbone_time

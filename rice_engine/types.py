@@ -205,6 +205,10 @@ class RefineParams:
     # alternative cuts kept per mask (1: SplitNet's best cut only, the paper); with more, each
     # split child draws one of the mask's cuts, so leaves can disagree about how to cut it
     split_pool: int = 1
+    # with a foreground from the caller: an initial mask with less than this share of its pixels
+    # inside it is background and dropped before the search (0 = off); the caller's foreground
+    # says where the objects are, as a segmenter's own foreground bounds its instances
+    foreground_gate: float = 0.5
 
     def __post_init__(self) -> None:
         self.validate()
@@ -240,6 +244,9 @@ class RefineParams:
         _num("margin", -1.0, 1.0)
         _num("add_margin", -1.0, 1.0)
         _num("min_cut_step", 0.0, 1.0, " (metres)")
+        if self.foreground_gate is None:
+            raise InputError("params.foreground_gate", "expected a share in [0, 1] (0 = off), got None")
+        _num("foreground_gate", 0.0, 1.0)
         if self.deadline_ms is not None:
             if isinstance(self.deadline_ms, bool) or not isinstance(self.deadline_ms, (int, float, np.floating)):
                 raise InputError("params.deadline_ms", f"expected a number of milliseconds, got {self.deadline_ms!r}")

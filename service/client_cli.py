@@ -74,7 +74,8 @@ def write_outputs(out_dir: Path, out: Any, rgb: Optional[np.ndarray] = None,
 # --------------------------------------------------------------------------- rice client
 def _params_from_args(a: argparse.Namespace) -> dict[str, Any]:
     p = {k: getattr(a, k) for k in ("iterations", "branch", "perturbations", "threshold", "max_nodes",
-                                     "max_edges", "min_size", "margin", "add_margin", "min_cut_step", "split_pool")
+                                     "max_edges", "min_size", "margin", "add_margin", "min_cut_step", "split_pool",
+                                     "foreground_gate")
          if getattr(a, k) is not None}
     if a.ops:
         p["ops"] = a.ops.split(",")
@@ -269,6 +270,9 @@ def register(subparsers) -> None:
                         "(default: the checkpoint's)")
     t.add_argument("--split-pool", type=int, default=None,
                    help="alternative cuts kept per mask, 1-5 (default 1: SplitNet's best cut only)")
+    t.add_argument("--foreground-gate", type=float, default=None,
+                   help="with --foreground: initial masks with less than this share in it are dropped, in [0, 1]; "
+                        "0 = off (default 0.5)")
     p.add_argument("--score", action="store_true",
                    help="POST /v1/score (gRPC Score): SGS-Net's quality estimate of the labels, keep probability "
                         "per mask and uncovered foreground regions; writes score.json and missed_labels.png")

@@ -88,16 +88,19 @@ class TreeIn(_Strict):
     use_sgs: Optional[Bool] = Field(None, description="false: SO-Nets only ablation")
     # the acceptance rules, calibrated per checkpoint (its model card); unset: the checkpoint's value
     margin: Optional[Num] = Field(None, ge=-1, le=1, description="a child is kept only if SGS-Net scores it this much "
-                                  "above its parent (default: the checkpoint's calibrated value, 0.03 shipped; "
+                                  "above its parent (default: the checkpoint's calibrated value, 0.05 shipped; "
                                   "0 = the paper's rule)")
     add_margin: Optional[Num] = Field(None, ge=-1, le=1, description="the same for children made by the Add op "
                                       "(default: the checkpoint's: 0.1 shipped with a foreground, 1.0 = no adds "
                                       "when the engine estimates the foreground; else margin)")
     min_cut_step: Optional[Num] = Field(None, ge=0, le=1, description="metres: a split is proposed only where the "
                                         "surfaces on the two sides of its cut lie this far apart (default: the "
-                                        "checkpoint's, 0.01 shipped; 0 = no check)")
+                                        "checkpoint's, 0 = no check shipped)")
     split_pool: Optional[Int] = Field(None, ge=1, le=5, description="alternative cuts kept per mask (default 1: "
                                       "SplitNet's best cut only); more lets the tree's leaves disagree about a cut")
+    foreground_gate: Optional[Num] = Field(None, ge=0, le=1, description="with a foreground in the request: initial "
+                                           "masks with less than this share of their pixels in it are dropped as "
+                                           "background before the search (default 0.5; 0 = off)")
 
 
 class BudgetIn(_Strict):
@@ -148,7 +151,8 @@ SCORE_PARAMS_EXAMPLE = {
 _PARAM_PATH = {"iterations": "tree.iterations", "branch": "tree.branch", "perturbations": "tree.perturbations",
                "threshold": "tree.threshold", "ops": "tree.ops", "min_size": "tree.min_size",
                "use_sgs": "tree.use_sgs", "margin": "tree.margin", "add_margin": "tree.add_margin",
-               "min_cut_step": "tree.min_cut_step", "split_pool": "tree.split_pool", "max_nodes": "budget.max_nodes", "max_edges": "budget.max_edges",
+               "min_cut_step": "tree.min_cut_step", "split_pool": "tree.split_pool",
+               "foreground_gate": "tree.foreground_gate", "max_nodes": "budget.max_nodes", "max_edges": "budget.max_edges",
                "deadline_ms": "budget.deadline_ms", "seed": "seed"}
 
 

@@ -718,3 +718,20 @@ def test_evidence_estimator_scales_confidence_by_the_doubts_and_adds_splitnets_b
     late = evid.refine(frame, gt, params=dataclasses.replace(params, deadline_ms=0.001, iterations=3))
     assert late.partial and late.objects and all(o.doubts == {} for o in late.objects)
     assert any("no time left for the SO-Nets' doubts" in n for n in late.notes)
+
+
+def test_masks_outside_a_given_foreground_are_dropped_as_background(refiner, scene):
+    frame, gt = scene
+    fg = gt == 1  # the caller's foreground leaves out box 3 entirely...
+    fg[:, :62] |= gt[:, :62] == 2  # ...and holds the first 2 of box 2's 40 columns only (a sliver of it)
+    p = dict(ops=("delete",), threshold=1.0, seed=0, **SMALL)  # no child can pass: the root is the answer
+    res = refiner.refine(frame, gt, foreground=fg, params=RefineParams(**p))
+    assert len(res.objects) == 1 and res.labels[50, 40] > 0 and not res.labels[gt >= 2].any()
+    assert any("2 of 3 initial masks" in n and "foreground_gate" in n for n in res.notes), res.notes
+    # half a mask inside is enough at the default share; 0 turns the gate off; no foreground, no gate
+    fg2 = fg | ((gt == 2) & (np.arange(gt.shape[1])[None, :] < 80))
+    assert len(refiner.refine(frame, gt, foreground=fg2, params=RefineParams(**p)).objects) == 2
+    assert len(refiner.refine(frame, gt, foreground=fg, params=RefineParams(foreground_gate=0, **p)).objects) == 3
+    assert len(refiner.refine(frame, gt, params=RefineParams(**p)).objects) == 3
+    with pytest.raises(InputError, match="foreground_gate"):
+        RefineParams(foreground_gate=1.5)

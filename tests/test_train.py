@@ -89,3 +89,46 @@ def test_split_only_updates_only_splitnet(tiny_dataset, tmp_path):
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert changed, "nothing was trained"
     assert all(k.startswith("split.") for k in changed), sorted(changed)[:5]
+
+
+def test_a_stream_turned_off_sees_nothing_and_stays_off_through_the_checkpoint(tiny_dataset, tmp_path):
+    import torch
+
+    from rice_engine.nets.config import NetConfig
+    from rice_engine.nets.model import RiceNets, load_checkpoint, save_checkpoint
+    from rice_engine.train.trainer import TrainConfig, Trainer
+
+    with pytest.raises(ValueError, match="streams_off"):
+        NetConfig(streams_off=("depth",))
+    torch.manual_seed(0)
+    nets = RiceNets(NetConfig(streams_off=("xyz",)), pretrained=False).eval()
+    s = nets.cfg.crop
+    rgb, mask = torch.randn(2, nets.cfg.feat_channels, s, s), (torch.rand(2, 1, s, s) > 0.5).float()
+    with torch.no_grad():
+        a = nets.encode(rgb, torch.randn(2, 3, s, s), mask)
+        b = nets.encode(rgb, torch.randn(2, 3, s, s), mask)
+        c = nets.encode(rgb, torch.randn(2, 3, s, s), 1 - mask)
+    assert torch.equal(a["split"], b["split"]) and torch.equal(a["delete"], b["delete"])  # xyz ignored
+    assert not torch.equal(a["split"], c["split"])  # the mask stream still counts
+    path = tmp_path / "w.pt"
+    save_checkpoint(nets, path)
+    assert load_checkpoint(path)[0].cfg.streams_off == ("xyz",)
+    # training with --streams-off sets it on the loaded weights and writes it into the result
+    cfg = TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "run"), steps1=2, steps2=0, lr=1e-3, seed=0,
+                      max_split_masks=4, max_delete_masks=4, depth_noise=False, init=str(path), streams_off=("rgb",))
+    final = Trainer(cfg).run(stages=(1,))
+    assert load_checkpoint(final)[0].cfg.streams_off == ("rgb",)
+
+
+def test_stage2_trees_rooted_in_the_classical_segmenter(tiny_dataset, tmp_path, monkeypatch):
+    from rice_engine import initial
+    from rice_engine.train.trainer import TrainConfig, Trainer
+
+    calls = []
+    real = initial.segment
+    monkeypatch.setattr(initial, "segment", lambda frame, **kw: calls.append(1) or real(frame, **kw))
+    cfg = TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "run"), steps1=0, steps2=3, lr=1e-3, seed=0,
+                      depth_noise=False, gt_root_share=0.0, classical_root_share=1.0, max_graphs=8, log_every=1)
+    Trainer(cfg).run(stages=(2,))
+    assert len(calls) == 3
+    assert len(_rows(tmp_path / "run", 2)) == 3

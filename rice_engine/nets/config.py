@@ -7,6 +7,9 @@ from dataclasses import dataclass
 from typing import Any
 
 
+STREAMS = ("rgb", "xyz", "mask")
+
+
 @dataclass(frozen=True)
 class NetConfig:
     # Sizes are chosen for CPU inference (``rice bench`` counts FLOPs): one crop through the three
@@ -28,6 +31,14 @@ class NetConfig:
     padding: float = 0.25  # crop padding, fraction of the square side on each side
     edge_distance: int = 10  # px, graph edges (set distance)
     modality_tune_blocks: int = 1  # stem + this many MBConv blocks are tuned during training
+    # streams fed zeros (an ablation: "rgb", "xyz", "mask"); kept in the checkpoint so that inference
+    # runs the networks the way they were trained
+    streams_off: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        bad = [s for s in self.streams_off if s not in STREAMS]
+        if bad:
+            raise ValueError(f"streams_off: unknown stream(s) {bad}; known: {', '.join(STREAMS)}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -13,7 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .config import NetConfig, gn
+from .config import STREAMS, NetConfig, gn
 
 
 def conv_gn_relu(cin: int, cout: int) -> nn.Sequential:
@@ -51,7 +51,11 @@ class StreamEncoder(nn.Module):
         self.mask = StreamCNN(1, cfg.mask_widths)
 
     def forward(self, rgb_feat: torch.Tensor, xyz: torch.Tensor, mask: torch.Tensor) -> list[list[torch.Tensor]]:
-        return [self.rgb(rgb_feat), self.xyz(xyz), self.mask(mask)]
+        ins = [rgb_feat, xyz, mask]
+        for name in self.cfg.streams_off:  # ablation: the stream sees nothing
+            k = STREAMS.index(name)
+            ins[k] = torch.zeros_like(ins[k])
+        return [self.rgb(ins[0]), self.xyz(ins[1]), self.mask(ins[2])]
 
     def pooled_dims(self) -> list[int]:
         q = self.cfg.crop // 16  # s/8 then 2×2 average pool

@@ -31,6 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="stage 2: weight of the parent-child ranking term, balanced by op and sign (0 = off)")
     p.add_argument("--gt-root-share", type=float, default=0.35,
                    help="stage 2: share of candidate trees rooted in the ground truth (the rest in simulated initials)")
+    p.add_argument("--classical-root-share", type=float, default=0.0,
+                   help="stage 2: share of candidate trees rooted in the bundled classical segmenter's output")
+    p.add_argument("--streams-off", default=None, metavar="LIST",
+                   help="ablation: feed zeros to these Node Encoder streams (comma list of rgb, xyz, mask; '' = none), "
+                        "in training and, through the checkpoint, at inference")
     p.add_argument("--max-graphs", type=int, default=32, help="stage 2: candidate graphs per frame")
     p.add_argument("--ship", default=None, help="copy the final weights here (e.g. rice_engine/weights/rice_v1.pt)")
     p.set_defaults(func=run)
@@ -43,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
                       seed=args.seed, device=args.device, threads=args.threads, init=args.init,
                       depth_noise=not args.no_depth_noise, modality_tuning=not args.no_modality_tuning,
                       split_loss=args.split_loss, split_only=args.split_only, pair_weight=args.pair_weight,
-                      gt_root_share=args.gt_root_share, max_graphs=args.max_graphs)
+                      gt_root_share=args.gt_root_share, classical_root_share=args.classical_root_share,
+                      streams_off=None if args.streams_off is None else tuple(x for x in args.streams_off.split(',') if x.strip()), max_graphs=args.max_graphs)
     stages = tuple(int(s) for s in args.stages.split(",") if s.strip())
     final = Trainer(cfg).run(stages)
     print(f"weights: {final}")

@@ -13,6 +13,7 @@ The final weights (fp16, small) go to ``<out>/rice.pt``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -59,6 +60,8 @@ class TrainConfig:
     so_net_children: bool = True  # stage 2 also scores children the SO-Nets propose (see proposer)
     pair_weight: float = 1.0  # parent-child ranking term, balanced by op and sign (parent_child_loss)
     gt_root_share: float = 0.35  # stage-2 roots that are the ground truth (the rest: simulated initials)
+    streams_off: Optional[tuple[str, ...]] = None  # None: as the initial weights; else these streams get zeros
+    classical_root_share: float = 0.0  # stage-2 roots from the bundled classical segmenter (rice_engine.initial)
     init: Optional[str] = None  # start from these weights (e.g. to retrain only stage 2)
     # SplitNet pixel loss: "balanced" (paper: BCE weighted by inverse class frequency) or "plain"
     # (mean BCE, as the reference code); see docs/method.md for the measured comparison.
@@ -235,6 +238,9 @@ class Trainer:
             self.nets, _ = load_checkpoint(cfg.init)
         else:
             self.nets = RiceNets(NetConfig.from_dict(cfg.net))
+        if cfg.streams_off is not None:  # an ablation (or undoing one): set on the loaded networks too
+            ncfg = dataclasses.replace(self.nets.cfg, streams_off=tuple(cfg.streams_off))
+            self.nets.cfg = self.nets.streams.cfg = ncfg
         self.nets.to(self.device)
         self.ncfg = self.nets.cfg
         self.rng = np.random.default_rng(cfg.seed)
@@ -386,9 +392,15 @@ class Trainer:
         # roots: the ground truth (every child is worse), the simulated initial methods, and
         # random mixtures of every kind of error (so every op is sometimes better, sometimes worse)
         u = self.rng.random()
+        sim = cfg.gt_root_share + cfg.classical_root_share  # below: the ground truth or the classical segmenter
         if u < cfg.gt_root_share:
             init = gt
-        elif u < (1 + cfg.gt_root_share) / 2:
+        elif u < sim:
+            from ..initial import segment
+            from ..types import Frame
+
+            init = segment(Frame(rgb=rgb, xyz=xyz))
+        elif u < (1 + sim) / 2:
             init = simulate_initial(gt, SPLIT_PROFILES[int(self.rng.integers(len(SPLIT_PROFILES)))], rng=self.rng,
                                     depth=xyz[..., 2], rgb=rgb)
         else:

@@ -63,7 +63,7 @@ class Intrinsics(_message.Message):
     def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ...) -> None: ...
 
 class TreeParams(_message.Message):
-    __slots__ = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs", "margin", "add_margin", "min_cut_step", "split_pool")
+    __slots__ = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs", "margin", "add_margin", "min_cut_step", "split_pool", "foreground_gate")
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     BRANCH_FIELD_NUMBER: _ClassVar[int]
     PERTURBATIONS_FIELD_NUMBER: _ClassVar[int]
@@ -75,6 +75,7 @@ class TreeParams(_message.Message):
     ADD_MARGIN_FIELD_NUMBER: _ClassVar[int]
     MIN_CUT_STEP_FIELD_NUMBER: _ClassVar[int]
     SPLIT_POOL_FIELD_NUMBER: _ClassVar[int]
+    FOREGROUND_GATE_FIELD_NUMBER: _ClassVar[int]
     iterations: int
     branch: int
     perturbations: int
@@ -86,7 +87,8 @@ class TreeParams(_message.Message):
     add_margin: float
     min_cut_step: float
     split_pool: int
-    def __init__(self, iterations: _Optional[int] = ..., branch: _Optional[int] = ..., perturbations: _Optional[int] = ..., threshold: _Optional[float] = ..., ops: _Optional[_Iterable[str]] = ..., min_size: _Optional[int] = ..., use_sgs: _Optional[bool] = ..., margin: _Optional[float] = ..., add_margin: _Optional[float] = ..., min_cut_step: _Optional[float] = ..., split_pool: _Optional[int] = ...) -> None: ...
+    foreground_gate: float
+    def __init__(self, iterations: _Optional[int] = ..., branch: _Optional[int] = ..., perturbations: _Optional[int] = ..., threshold: _Optional[float] = ..., ops: _Optional[_Iterable[str]] = ..., min_size: _Optional[int] = ..., use_sgs: _Optional[bool] = ..., margin: _Optional[float] = ..., add_margin: _Optional[float] = ..., min_cut_step: _Optional[float] = ..., split_pool: _Optional[int] = ..., foreground_gate: _Optional[float] = ...) -> None: ...
 
 class Budget(_message.Message):
     __slots__ = ("max_nodes", "max_edges", "deadline_ms")
