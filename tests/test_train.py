@@ -124,6 +124,9 @@ def test_stage2_trees_rooted_in_the_classical_segmenter(tiny_dataset, tmp_path, 
     from rice_engine import initial
     from rice_engine.train.trainer import TrainConfig, Trainer
 
+    with pytest.raises(ValueError, match="sum to at most 1"):
+        Trainer(TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "bad"), gt_root_share=0.5,
+                            classical_root_share=0.6))
     calls = []
     real = initial.segment
     monkeypatch.setattr(initial, "segment", lambda frame, **kw: calls.append(1) or real(frame, **kw))

@@ -227,6 +227,10 @@ def split_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, 
 # ------------------------------------------------------------------------------- trainer
 class Trainer:
     def __init__(self, cfg: TrainConfig):
+        shares = (cfg.gt_root_share, cfg.classical_root_share)
+        if min(shares) < 0 or sum(shares) > 1:
+            raise ValueError(f"gt_root_share {shares[0]} and classical_root_share {shares[1]} must be ≥ 0 "
+                             "and sum to at most 1 (the rest of the trees are rooted in simulated initials)")
         self.cfg = cfg
         self.out = Path(cfg.out).expanduser()
         self.out.mkdir(parents=True, exist_ok=True)
