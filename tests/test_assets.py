@@ -405,6 +405,45 @@ def test_realistic_is_deterministic_and_held_out(realistic_run, tiny_cache, tmp_
                 assert o["asset"] in held
 
 
+def test_camouflaged_objects_wear_the_table_texture(realistic_run, tiny_cache, tmp_path):
+    from rice_engine.data.synth import SynthConfig, run_synth
+
+    _, plain_cfg, _ = realistic_run
+    assert "camouflage" not in plain_cfg.to_dict()  # splits made before the option keep their config
+    with pytest.raises(ValueError, match="camouflage"):
+        SynthConfig(style="realistic", camouflage=1.5)
+    with pytest.raises(ValueError, match="realistic"):
+        SynthConfig(camouflage=0.5)
+    cfg = SynthConfig(style="realistic", assets=str(tiny_cache), seed=2, camouflage=1.0, **REAL_SMALL)
+    run_synth(cfg, tmp_path / "camo", scenes=1, progress=False)
+    assert json.loads((tmp_path / "camo/synth_config.json").read_text())["camouflage"] == 1.0
+
+    camo_metas, camo = _table_contrast(tmp_path / "camo")
+    for meta in camo_metas:
+        table = meta["surfaces"]["table"]["texture"]
+        assert meta["objects"] and all(o["texture"] == f"camouflage:{table}" for o in meta["objects"])
+    _, plain = _table_contrast(realistic_run[0])
+    assert np.mean(camo) < np.mean(plain), (camo, plain)
+
+
+def _table_contrast(folder):
+    """Per frame: its meta and the mean distance of each object's median colour to the table's beside them."""
+    import cv2
+
+    from rice_engine.data import list_frames, read_frame
+
+    metas, out = [], []
+    for f in list_frames(folder):
+        frame, labels, _ = read_frame(f)
+        meta = json.loads((f / "meta.json").read_text())
+        near = cv2.dilate((labels > 0).astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool) & (labels == 0)
+        table = np.median(frame.rgb[near].astype(float), axis=0)
+        objs = [np.median(frame.rgb[labels == o["label"]].astype(float), axis=0) for o in meta["objects"]]
+        metas.append(meta)
+        out.append(float(np.mean([np.linalg.norm(c - table) for c in objs])))
+    return metas, out
+
+
 def test_realistic_without_assets_and_cli(tmp_path):
     pytest.importorskip("pybullet")
     from rice_engine.cli import build_parser
@@ -423,6 +462,11 @@ def test_realistic_without_assets_and_cli(tmp_path):
     assert meta["depth_scale"] == pytest.approx(0.0001)
     bad = parser.parse_args(["data", "synth", "--scenes", "1", "--out", str(tmp_path / "x"), "--sensor", "kinect_v1"])
     assert bad.func(bad) == 2  # sensor options belong to the realistic style
+    bad = parser.parse_args(["data", "synth", "--scenes", "1", "--out", str(tmp_path / "x"), "--camouflage", "0.2"])
+    assert bad.func(bad) == 2  # so does camouflage
+    bad = parser.parse_args(["data", "synth", "--style", "realistic", "--scenes", "1", "--out", str(tmp_path / "x"),
+                             "--camouflage", "2"])
+    assert bad.func(bad) == 2 and not (tmp_path / "x").exists()  # a share, checked before anything is written
 
 
 def test_comparison_sheet_with_real_frames(realistic_run, ycbv_root, tmp_path):

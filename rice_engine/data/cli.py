@@ -20,18 +20,23 @@ def _synth(args: argparse.Namespace) -> int:
     if args.style != "default":
         from .assets import MANIFEST, default_cache
 
-        extra = dict(style=args.style, assets=args.assets, sensors=tuple(args.sensor) if args.sensor else None)
+        extra = dict(style=args.style, assets=args.assets, sensors=tuple(args.sensor) if args.sensor else None,
+                     camouflage=args.camouflage)
         cache = Path(args.assets).expanduser() if args.assets else default_cache()
         if args.assets != "none" and not (cache / MANIFEST).is_file():
             print(f"note: no asset cache at {cache} (run `rice data assets`); using generated packaging, "
                   f"procedural surfaces and default-style objects only", file=sys.stderr)
-    elif args.assets or args.sensor:
-        print("--assets and --sensor apply to --style realistic only", file=sys.stderr)
+    elif args.assets or args.sensor or args.camouflage:
+        print("--assets, --sensor and --camouflage apply to --style realistic only", file=sys.stderr)
         return 2
-    cfg = SynthConfig(split=args.split, seed=args.seed, width=args.width, height=args.height, views=args.views,
-                      min_objects=args.min_objects if args.min_objects is not None else lo,
-                      max_objects=args.max_objects if args.max_objects is not None else hi,
-                      min_area=args.min_area, **extra)
+    try:
+        cfg = SynthConfig(split=args.split, seed=args.seed, width=args.width, height=args.height, views=args.views,
+                          min_objects=args.min_objects if args.min_objects is not None else lo,
+                          max_objects=args.max_objects if args.max_objects is not None else hi,
+                          min_area=args.min_area, **extra)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     stats = run_synth(cfg, Path(args.out), args.scenes, workers=args.workers, start=args.start,
                       progress=not args.no_progress)
     print(json.dumps({"out": str(args.out), **stats}), file=sys.stderr)
@@ -99,6 +104,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--sensor", action="append", default=None,
                    help="realistic: sensor model(s) to draw from (repeatable; default all): realsense_d435, "
                         "kinect_v1, asus_xtion, azure_kinect, ycbv_camera")
+    s.add_argument("--camouflage", type=float, default=0.0, metavar="SHARE",
+                   help="realistic: share of objects textured like the table top under them, so that only depth "
+                        "and shape tell them apart (default 0)")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_synth)
 

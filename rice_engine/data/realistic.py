@@ -218,6 +218,7 @@ class _Builder:
         top = pick_surface(rng, self.textures, TABLE_CATEGORIES)
         reps = float(rng.uniform(0.6, 2.5)) if top.info["category"] != "cloth" else float(rng.uniform(1.5, 4.0))
         _textured_box(pb, [tx / 2, ty / 2, thick / 2], [0, 0, -thick / 2], self.load_texture(top.image), reps, True)
+        self.table_top = top
         leg = pick_surface(rng, self.textures, {"wood": 0.5, "metal": 0.5}, 128)
         leg_tex = self.load_texture(leg.image)
         for sx in (-1, 1):
@@ -278,7 +279,30 @@ class _Builder:
 
     # -- objects
     def make_object(self, pos: list[float], upright: bool) -> tuple[int, SceneObject, float]:
-        """(body, description, bounding radius) of one object drawn from the scene's sources."""
+        """(body, description, bounding radius) of one object drawn from the scene's sources; a share
+        ``cfg.camouflage`` of them then wears the table top's texture (see :meth:`camouflage`)."""
+        body, obj, radius = self._make_object(pos, upright)
+        share = float(getattr(self.cfg, "camouflage", 0.0))
+        if share > 0 and self.rng.random() < share:  # no draw at 0: older splits regenerate unchanged
+            self.camouflage(body, obj)
+        return body, obj, radius
+
+    def camouflage(self, body: int, obj: SceneObject) -> None:
+        """Texture ``body`` with a random crop of the table top's image, slightly re-tinted: an object that
+        looks like the table under it (a cardboard box on a wooden table, a white cup on a white cloth)."""
+        top = getattr(self, "table_top", None)
+        if top is None:
+            return
+        rng, img = self.rng, top.image
+        h, w = img.shape[:2]
+        s = int(rng.integers(max(16, min(h, w) // 4), min(h, w) + 1))
+        y, x = int(rng.integers(0, h - s + 1)), int(rng.integers(0, w - s + 1))
+        crop = cv2.resize(np.ascontiguousarray(img[y:y + s, x:x + s]), (256, 256), interpolation=cv2.INTER_AREA)
+        crop = np.clip(crop.astype(np.float32) * rng.uniform(0.9, 1.1, 3), 0, 255).astype(np.uint8)
+        self.pb.changeVisualShape(body, -1, textureUniqueId=self.load_texture(crop), rgbaColor=[1, 1, 1, 1])
+        obj.texture = f"camouflage:{top.info['texture']}"
+
+    def _make_object(self, pos: list[float], upright: bool) -> tuple[int, SceneObject, float]:
         import pybullet as p
 
         from .packaging import make_package

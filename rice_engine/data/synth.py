@@ -121,6 +121,9 @@ class SynthConfig:
     style: str = "default"
     assets: Optional[str] = None  # asset cache (rice data assets); None = the default cache, "none" = no assets
     sensors: Optional[tuple[str, ...]] = None  # sensor models to draw from (None = all, see sensors.SENSORS)
+    # realistic: share of objects textured with a crop of the table top's own texture (a brown box on a wooden
+    # table, a white cup on a white cloth), so that only depth and shape tell them from the table; 0 draws nothing
+    camouflage: float = 0.0
 
     def __post_init__(self) -> None:
         if self.style not in STYLES:
@@ -131,12 +134,18 @@ class SynthConfig:
             raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects}, {self.max_objects}")
         if self.views < 1 or self.width < 8 or self.height < 8:
             raise ValueError("views must be >= 1 and images at least 8×8")
+        if not 0.0 <= self.camouflage <= 1.0:
+            raise ValueError(f"camouflage must be a share in [0, 1], got {self.camouflage}")
+        if self.camouflage and self.style != "realistic":
+            raise ValueError("camouflage applies to the realistic style only")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         if self.style == "default":  # the default style's synth_config.json stays as it was
-            for k in ("style", "assets", "sensors"):
+            for k in ("style", "assets", "sensors", "camouflage"):
                 d.pop(k)
+        elif not self.camouflage:  # realistic splits made before the option keep their config
+            d.pop("camouflage")
         return d
 
 

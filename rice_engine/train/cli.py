@@ -27,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="SplitNet loss: balanced = class-weighted BCE (paper), plain = mean BCE (reference code)")
     p.add_argument("--split-only", action="store_true",
                    help="stage 1 trains only the SplitNet decoder (e.g. to recalibrate shipped weights with --init)")
+    p.add_argument("--delete-only", action="store_true",
+                   help="stage 1 trains only DeleteNet (its stream heads and MLP; streams, SplitNet kept)")
     p.add_argument("--pair-weight", type=float, default=1.0,
                    help="stage 2: weight of the parent-child ranking term, balanced by op and sign (0 = off)")
     p.add_argument("--gt-root-share", type=float, default=0.35,
@@ -47,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(data=args.data, out=args.out, steps1=args.steps1, steps2=args.steps2, lr=args.lr,
                       seed=args.seed, device=args.device, threads=args.threads, init=args.init,
                       depth_noise=not args.no_depth_noise, modality_tuning=not args.no_modality_tuning,
-                      split_loss=args.split_loss, split_only=args.split_only, pair_weight=args.pair_weight,
+                      split_loss=args.split_loss, split_only=args.split_only,
+                      delete_only=args.delete_only, pair_weight=args.pair_weight,
                       gt_root_share=args.gt_root_share, classical_root_share=args.classical_root_share,
                       streams_off=None if args.streams_off is None else tuple(x for x in args.streams_off.split(',') if x.strip()), max_graphs=args.max_graphs)
     stages = tuple(int(s) for s in args.stages.split(",") if s.strip())

@@ -67,6 +67,7 @@ class TrainConfig:
     # (mean BCE, as the reference code); see docs/method.md for the measured comparison.
     split_loss: str = "balanced"
     split_only: bool = False  # stage 1 updates only the SplitNet decoder (streams, DeleteNet, SGS-Net kept)
+    delete_only: bool = False  # stage 1 updates only DeleteNet (its stream heads + MLP; streams, SplitNet, SGS-Net kept)
     net: dict[str, Any] = field(default_factory=dict)
 
 
@@ -231,6 +232,8 @@ class Trainer:
         if min(shares) < 0 or sum(shares) > 1:
             raise ValueError(f"gt_root_share {shares[0]} and classical_root_share {shares[1]} must be ≥ 0 "
                              "and sum to at most 1 (the rest of the trees are rooted in simulated initials)")
+        if cfg.split_only and cfg.delete_only:
+            raise ValueError("split_only and delete_only exclude each other (neither: stage 1 trains both)")
         self.cfg = cfg
         self.out = Path(cfg.out).expanduser()
         self.out.mkdir(parents=True, exist_ok=True)
@@ -284,6 +287,8 @@ class Trainer:
         n = self.nets
         if self.cfg.split_only:
             return list(n.split.parameters())
+        if self.cfg.delete_only:
+            return list(n.delete_head.parameters()) + list(n.delete.parameters())
         mods = [n.adapter, n.streams, n.split, n.delete_head, n.delete]
         ps = [p for m in mods for p in m.parameters()]
         if self.cfg.modality_tuning:
@@ -302,7 +307,7 @@ class Trainer:
         # one simulated initial segmentation per step feeds both heads (it is the costly part)
         init = simulate_initial(gt, SPLIT_PROFILES[int(self.rng.integers(len(SPLIT_PROFILES)))], rng=self.rng,
                                 depth=xyz[..., 2], rgb=rgb)
-        sm = split_masks(gt, init, self.rng, cfg)
+        sm = [] if cfg.delete_only else split_masks(gt, init, self.rng, cfg)
         dm, dl, dg = delete_masks(gt, init, self.rng, cfg)
         items: list[Item] = [mask_item(m, None, s, self._padding(), True) for m in sm]
         items += [mask_item(m, None, s, self._padding(), False) for m in dm]
@@ -467,7 +472,7 @@ class Trainer:
     # -- loops -------------------------------------------------------------------------
     def run_stage(self, stage: int, steps: int) -> None:
         params = self.stage1_params() if stage == 1 else self.stage2_params()
-        if stage == 2 or self.cfg.split_only:
+        if stage == 2 or self.cfg.split_only or self.cfg.delete_only:
             for p in self.nets.parameters():
                 p.requires_grad_(False)
             for p in params:
