@@ -75,39 +75,29 @@ def test_split_losses():
         split_loss(logits, target, valid, "focal")
 
 
-def test_split_only_updates_only_splitnet(tiny_dataset, tmp_path):
+@pytest.mark.parametrize("only, parts", [("split_only", ("split.",)), ("delete_only", ("delete.", "delete_head."))])
+def test_stage1_only_one_network_updates_only_it(tiny_dataset, tmp_path, only, parts):
     import torch
 
     from rice_engine.train.trainer import TrainConfig, Trainer
 
     cfg = TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "run"), steps1=3, steps2=0, lr=1e-2, seed=0,
-                      max_split_masks=8, max_delete_masks=8, depth_noise=False, split_loss="plain", split_only=True)
+                      max_split_masks=8, max_delete_masks=8, depth_noise=False, split_loss="plain", **{only: True})
     tr = Trainer(cfg)
     before = {k: v.detach().clone() for k, v in tr.nets.state_dict().items()}
     tr.run(stages=(1,))
     after = tr.nets.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert changed, "nothing was trained"
-    assert all(k.startswith("split.") for k in changed), sorted(changed)[:5]
+    assert all(k.startswith(parts) for k in changed), sorted(changed)[:5]
+    assert all(any(k.startswith(p) for k in changed) for p in parts), sorted(changed)[:5]
 
 
-def test_delete_only_updates_only_deletenet(tiny_dataset, tmp_path):
-    import torch
-
+def test_split_only_and_delete_only_exclude_each_other(tiny_dataset, tmp_path):
     from rice_engine.train.trainer import TrainConfig, Trainer
 
-    cfg = TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "run"), steps1=3, steps2=0, lr=1e-2, seed=0,
-                      max_split_masks=8, max_delete_masks=8, depth_noise=False, delete_only=True)
-    tr = Trainer(cfg)
-    before = {k: v.detach().clone() for k, v in tr.nets.state_dict().items()}
-    tr.run(stages=(1,))
-    after = tr.nets.state_dict()
-    changed = {k for k in before if not torch.equal(before[k], after[k])}
-    assert changed, "nothing was trained"
-    assert all(k.startswith(("delete.", "delete_head.")) for k in changed), sorted(changed)[:5]
-    assert any(k.startswith("delete.") for k in changed) and any(k.startswith("delete_head.") for k in changed)
     with pytest.raises(ValueError, match="exclude"):
-        Trainer(TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "r2"), split_only=True, delete_only=True))
+        Trainer(TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "r"), split_only=True, delete_only=True))
 
 
 def test_a_stream_turned_off_sees_nothing_and_stays_off_through_the_checkpoint(tiny_dataset, tmp_path):
