@@ -193,6 +193,7 @@ class _Builder:
 
         self.res = library.label_resources(self.split) if library else LabelResources.default()
         self._n = 0
+        self.table_top: Optional[SurfacePick] = None  # set by room_and_table (camouflage copies its texture)
 
     def load_texture(self, img: np.ndarray) -> int:
         path = self.tmp / f"t{self._n:03d}.png"
@@ -282,17 +283,15 @@ class _Builder:
         """(body, description, bounding radius) of one object drawn from the scene's sources; a share
         ``cfg.camouflage`` of them then wears the table top's texture (see :meth:`camouflage`)."""
         body, obj, radius = self._make_object(pos, upright)
-        share = float(getattr(self.cfg, "camouflage", 0.0))
-        if share > 0 and self.rng.random() < share:  # no draw at 0: older splits regenerate unchanged
+        if self.cfg.camouflage > 0 and self.rng.random() < self.cfg.camouflage:  # no draw at 0: older splits regenerate unchanged
             self.camouflage(body, obj)
         return body, obj, radius
 
     def camouflage(self, body: int, obj: SceneObject) -> None:
         """Texture ``body`` with a random crop of the table top's image, slightly re-tinted: an object that
         looks like the table under it (a cardboard box on a wooden table, a white cup on a white cloth)."""
-        top = getattr(self, "table_top", None)
-        if top is None:
-            return
+        top = self.table_top
+        assert top is not None, "room_and_table() makes the table before any object"
         rng, img = self.rng, top.image
         h, w = img.shape[:2]
         s = int(rng.integers(max(16, min(h, w) // 4), min(h, w) + 1))
