@@ -267,6 +267,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="how far a child must score above its parent (default: the checkpoint's)")
     g.add_argument("--add-margin", type=float, default=None,
                    help="the margin for children of the Add op (default: the checkpoint's)")
+    g.add_argument("--merge-margin", type=float, default=None,
+                   help="the margin for children of the Merge op (default: the checkpoint's)")
+    g.add_argument("--delete-margin", type=float, default=None,
+                   help="the margin for children of the Delete op (default: the checkpoint's)")
     g.add_argument("--min-cut-step", type=float, default=None,
                    help="metres: a split needs this surface step along its cut (default: the checkpoint's; 0 = off)")
     g.add_argument("--foreground-gate", type=float, default=RefineParams.foreground_gate,
@@ -291,6 +295,7 @@ def _run_experiments(args: argparse.Namespace) -> int:
                           seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=args.figures_dir,
                           foreground=args.foreground,
                           params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
+                                              merge_margin=args.merge_margin, delete_margin=args.delete_margin,
                                               min_cut_step=args.min_cut_step, split_pool=args.split_pool,
                                               foreground_gate=args.foreground_gate))
     md = markdown(out)

@@ -75,6 +75,8 @@ class Refiner:
         # the Add op's margin when the foreground is the engine's own table-plane estimate (it
         # holds unlabelled clutter: monitors, cables, the far table edge), if the checkpoint has one
         self.default_add_margin_estimated = self.meta.get("add_margin_estimated_foreground")
+        self.default_merge_margin = self.meta.get("merge_margin")  # None: the margin
+        self.default_delete_margin = self.meta.get("delete_margin")  # None: the margin
         # the smallest surface step (m) along a split's cut: calibrated per checkpoint; 0 = no check
         self.default_min_cut_step = float(self.meta.get("min_cut_step", 0.0))
         # how the tree becomes uncertainty: "leaves" (the paper: contours over the leaves),
@@ -340,6 +342,10 @@ class Refiner:
             if estimated_foreground and self.default_add_margin_estimated is not None:
                 add = self.default_add_margin_estimated
             params = dataclasses.replace(params, add_margin=float(params.margin if add is None else add))
+        for name in ("merge_margin", "delete_margin"):
+            if getattr(params, name) is None:
+                own = getattr(self, f"default_{name}")
+                params = dataclasses.replace(params, **{name: float(params.margin if own is None else own)})
         if params.min_cut_step is None:
             params = dataclasses.replace(params, min_cut_step=self.default_min_cut_step)
         return params

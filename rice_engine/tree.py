@@ -3,8 +3,8 @@
 K expansion iterations over a snapshot of the current leaves; each leaf gets up
 to B candidate children, one random operation each (drawn uniformly among the
 enabled operations that have a perturbation scoring ≥ threshold); a child is
-kept only if SGS-Net scores it more than ``params.margin`` (calibrated per checkpoint; 0 = the paper's rule)
-above its parent. The search stops as
+kept only if SGS-Net scores it more than ``params.margin`` (``add_margin`` / ``merge_margin`` /
+``delete_margin`` for those ops; calibrated per checkpoint; 0 = the paper's rule) above its parent. The search stops as
 soon as the total number of graph nodes or edges in the tree would exceed the
 budget (that child is not kept), or when the deadline passes or would pass
 during the next leaf expansion (checked before every leaf expansion, against
@@ -114,7 +114,8 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     stats = TreeStats()
     use_sgs = p.use_sgs
     margin = p.margin or 0.0  # unresolved (None): the paper's strict comparison
-    add_margin = margin if p.add_margin is None else p.add_margin
+    op_margin = {op: margin if getattr(p, f"{op}_margin") is None else getattr(p, f"{op}_margin")
+                 for op in ("add", "merge", "delete")}
     # Uncached mode reproduces the reference implementation's work pattern as the baseline: every
     # graph built and encoded from scratch, all SO-Nets run on each expanded leaf, the parent
     # re-scored in each comparison. The results are the same as in cached mode (asserted by the tests).
@@ -184,7 +185,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             else:
                 scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
             for (op, child), s in zip(children, scores):
-                if use_sgs and not s > leaf.score + (add_margin if op == "add" else margin):
+                if use_sgs and not s > leaf.score + op_margin.get(op, margin):
                     stats.rejected += 1
                     rejected.add(child.keyset)
                     tree.rejected.append(TreeNode(child, s, leaf_id, op, leaf.depth + 1))

@@ -198,6 +198,9 @@ class RefineParams:
     # the same for children made by the Add op (SGS-Net scores added masks too high on real
     # frames: fragments of objects, unlabelled clutter); None: the checkpoint's (else ``margin``)
     add_margin: Optional[float] = None
+    # the same for children made by the Merge and Delete ops; None: the checkpoint's (else ``margin``)
+    merge_margin: Optional[float] = None
+    delete_margin: Optional[float] = None
     # a split is proposed only where the surfaces on the two sides of its cut lie at least this far
     # apart (metres: a depth step or a crease; a printed edge has none); None: the checkpoint's
     # calibrated value (0 = no check, for checkpoints that carry none)
@@ -243,6 +246,8 @@ class RefineParams:
         _num("threshold", 0.0, 1.0)
         _num("margin", -1.0, 1.0)
         _num("add_margin", -1.0, 1.0)
+        _num("merge_margin", -1.0, 1.0)
+        _num("delete_margin", -1.0, 1.0)
         _num("min_cut_step", 0.0, 1.0, " (metres)")
         if self.foreground_gate is None:
             raise InputError("params.foreground_gate", "expected a share in [0, 1] (0 = off), got None")

@@ -74,7 +74,8 @@ def write_outputs(out_dir: Path, out: Any, rgb: Optional[np.ndarray] = None,
 # --------------------------------------------------------------------------- rice client
 def _params_from_args(a: argparse.Namespace) -> dict[str, Any]:
     p = {k: getattr(a, k) for k in ("iterations", "branch", "perturbations", "threshold", "max_nodes",
-                                     "max_edges", "min_size", "margin", "add_margin", "min_cut_step", "split_pool",
+                                     "max_edges", "min_size", "margin", "add_margin", "merge_margin",
+                                     "delete_margin", "min_cut_step", "split_pool",
                                      "foreground_gate")
          if getattr(a, k) is not None}
     if a.ops:
@@ -265,6 +266,9 @@ def register(subparsers) -> None:
                    help="SGS-Net score a child needs above its parent, in [-1, 1] (default: the checkpoint's)")
     t.add_argument("--add-margin", type=float, default=None,
                    help="the same for the Add op's children, in [-1, 1] (default: the checkpoint's)")
+    for op in ("merge", "delete"):
+        t.add_argument(f"--{op}-margin", type=float, default=None,
+                       help=f"the same for the {op.capitalize()} op's children, in [-1, 1] (default: the checkpoint's)")
     t.add_argument("--min-cut-step", type=float, default=None,
                    help="metres of surface step a split needs along its cut, in [0, 1]; 0 = off "
                         "(default: the checkpoint's)")

@@ -93,6 +93,10 @@ class TreeIn(_Strict):
     add_margin: Optional[Num] = Field(None, ge=-1, le=1, description="the same for children made by the Add op "
                                       "(default: the checkpoint's: 0.1 shipped with a foreground, 1.0 = no adds "
                                       "when the engine estimates the foreground; else margin)")
+    merge_margin: Optional[Num] = Field(None, ge=-1, le=1, description="the same for children made by the Merge "
+                                        "op (default: the checkpoint's; else margin)")
+    delete_margin: Optional[Num] = Field(None, ge=-1, le=1, description="the same for children made by the "
+                                         "Delete op (default: the checkpoint's; else margin)")
     min_cut_step: Optional[Num] = Field(None, ge=0, le=1, description="metres: a split is proposed only where the "
                                         "surfaces on the two sides of its cut lie this far apart (default: the "
                                         "checkpoint's, 0 = no check shipped)")
@@ -151,6 +155,7 @@ SCORE_PARAMS_EXAMPLE = {
 _PARAM_PATH = {"iterations": "tree.iterations", "branch": "tree.branch", "perturbations": "tree.perturbations",
                "threshold": "tree.threshold", "ops": "tree.ops", "min_size": "tree.min_size",
                "use_sgs": "tree.use_sgs", "margin": "tree.margin", "add_margin": "tree.add_margin",
+               "merge_margin": "tree.merge_margin", "delete_margin": "tree.delete_margin",
                "min_cut_step": "tree.min_cut_step", "split_pool": "tree.split_pool",
                "foreground_gate": "tree.foreground_gate", "max_nodes": "budget.max_nodes", "max_edges": "budget.max_edges",
                "deadline_ms": "budget.deadline_ms", "seed": "seed"}

@@ -17,7 +17,7 @@ _ENC = {pb.Image.PNG: "png", pb.Image.JPEG: "jpeg", pb.Image.RAW: "raw", pb.Imag
 _DT = {pb.Image.UINT8: "uint8", pb.Image.UINT16: "uint16", pb.Image.FLOAT32: "float32"}
 _DT_BACK = {v: k for k, v in _DT.items()}
 _TREE = ("iterations", "branch", "perturbations", "threshold", "min_size", "use_sgs", "margin", "add_margin",
-         "min_cut_step", "split_pool", "foreground_gate")
+         "merge_margin", "delete_margin", "min_cut_step", "split_pool", "foreground_gate")
 _BUDGET = ("max_nodes", "max_edges", "deadline_ms")
 
 

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -13,16 +11,12 @@ from rice_engine.nets.config import NetConfig
 from rice_engine.nets.model import RiceNets
 from rice_engine.refiner import Refiner
 
+from example_scripts import load_example
 from scenes import box_scene
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location("deletenet_check", REPO / "examples" / "deletenet_check.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_example("deletenet_check")
 
 
 def test_truth_and_profile_checks_count_every_object(tmp_path, capsys):

@@ -643,6 +643,31 @@ def test_add_margin_is_stricter_with_the_estimated_foreground(refiner):
     assert plain.resolve_params(RefineParams(), estimated_foreground=True).add_margin == 0.1
 
 
+
+def test_delete_margin_resolves_from_the_checkpoint_else_the_margin(refiner):
+    r = Refiner(refiner.nets, torch.device("cpu"), "meta-test", {"margin": 0.03, "delete_margin": 0.2})
+    assert r.resolve_params(RefineParams()).delete_margin == 0.2
+    assert r.resolve_params(RefineParams(delete_margin=0.0)).delete_margin == 0.0  # 0 is a value, not "unset"
+    plain = Refiner(refiner.nets, torch.device("cpu"), "meta-test", {"margin": 0.03})
+    assert plain.resolve_params(RefineParams()).delete_margin == 0.03
+    with pytest.raises(InputError, match="params.delete_margin"):
+        RefineParams(delete_margin=1.5)
+
+
+@pytest.mark.parametrize("op", ["delete", "split"])
+def test_delete_margin_binds_the_delete_op_only(refiner, scene, growing_tree, op):
+    """A delete margin above any score gap stops every Delete child and no other op's; the
+    plain margin above any gap with a loose delete margin stops every child but deletes."""
+    frame, gt = scene
+    base = dict(ops=(op,), threshold=0.0, iterations=2, branch=2, seed=3, **SMALL)
+    loose, _ = _tree(refiner, frame, gt, RefineParams(margin=-1.0, delete_margin=-1.0, **base))
+    assert len(loose.nodes) > 1  # every child kept: the op does make children here
+    strict_delete, _ = _tree(refiner, frame, gt, RefineParams(margin=-1.0, delete_margin=1.0, **base))
+    strict_rest, _ = _tree(refiner, frame, gt, RefineParams(margin=1.0, delete_margin=-1.0, **base))
+    kept, stopped = (strict_rest, strict_delete) if op == "delete" else (strict_delete, strict_rest)
+    assert len(stopped.nodes) == 1 and stopped.stats.rejected > 0
+    assert len(kept.nodes) == len(loose.nodes) and kept.stats.rejected == 0
+
 # --------------------------------------------------------------------------- doubts / evidence estimator
 def test_mask_doubts_are_the_so_nets_own_outputs_for_each_mask(refiner, scene):
     """delete = DeleteNet on the graph, merge = the best merge score of a touching pair, split =

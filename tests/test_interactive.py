@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,16 +13,14 @@ from rice_engine import InputError  # noqa: E402
 from rice_engine.data.interactive import InteractiveScene  # noqa: E402
 from rice_engine.types import ObjectInfo, RefineResult  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+from example_scripts import load_example  # noqa: E402
+
 SMALL = dict(width=240, height=180, min_objects=4, max_objects=5, min_area=100, settle_steps=120)
 SEED = 2
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location("look_here_loop", REPO / "examples" / "look_here_loop.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_example("look_here_loop")
 
 
 @pytest.fixture(scope="module")

@@ -38,7 +38,8 @@ META = json.loads((DEMO / "meta.json").read_text())
 DEMO_FILES = {"rgb": DEMO / "rgb.png", "depth": DEMO / "depth.png", "initial": DEMO / "initial.png"}
 DEMO_OPTS = {"intrinsics": META["intrinsics"], "depth_scale": META["depth_scale"], "seed": 0}
 SMALL = {"iterations": 1, "branch": 2}  # a cheap tree: seconds per frame on one CPU thread
-LOOSE = {**SMALL, "margin": -1.0, "add_margin": -1.0}  # every child is kept, whatever SGS-Net thinks of it
+LOOSE = {**SMALL, "margin": -1.0, "add_margin": -1.0, "merge_margin": -1.0,
+         "delete_margin": -1.0}  # every child is kept, whatever SGS-Net thinks of it
 SERVER_STACK = ("torch", "fastapi", "pydantic", "pydantic_settings", "starlette", "uvicorn", "cv2", "scipy",
                 "skimage", "rice_engine", "service")
 KEY = "rice-client-test-key"
@@ -164,7 +165,8 @@ def test_bad_input_is_bad_input(stub) -> None:
                     call(**kw, params=params)
                 assert ei.value.field == field_prefix + field, (params, ei.value)
                 assert words in ei.value.message and field in ei.value.message, (params, ei.value.message)
-        assert rest.refine(**kw, params={"margin": 1.0, "add_margin": -1.0, "min_cut_step": 0.0}).num_objects == 5
+        strict = {"margin": 1.0, "merge_margin": 1.0, "delete_margin": 1.0, "add_margin": -1.0, "min_cut_step": 0.0}
+        assert rest.refine(**kw, params=strict).num_objects == 5
         out = list(g.stream([kw, {**kw, "params": {"margin": 7.0}}, kw], timeout_s=20))
     assert [o.error is None for o in out] == [True, False, True]
     assert isinstance(out[1].error, BadInput) and out[1].error.field == "tree.margin"

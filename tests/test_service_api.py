@@ -188,6 +188,7 @@ BAD = [
     ("out_of_range_param", {}, {"tree": {"threshold": 2.0}}, 400, "params.tree.threshold"),
     ("out_of_range_margin", {}, {"tree": {"margin": 1.5}}, 400, "params.tree.margin"),
     ("non_numeric_add_margin", {}, {"tree": {"add_margin": "high"}}, 400, "params.tree.add_margin"),
+    ("out_of_range_merge_margin", {}, {"tree": {"merge_margin": -1.5}}, 400, "params.tree.merge_margin"),
     ("negative_min_cut_step", {}, {"tree": {"min_cut_step": -0.01}}, 400, "params.tree.min_cut_step"),
     ("unknown_param", {}, {"colour": "blue"}, 400, "params.colour"),
     ("params_not_json", dict(params=(None, "{nope", "application/json")), None, 400, "params"),

@@ -129,12 +129,13 @@ def test_bad_input_names_the_field(field, b, opts) -> None:
 
 
 def test_acceptance_rules_reach_refine_params_from_json_and_protobuf() -> None:
-    """tree.margin / add_margin / min_cut_step: unset stays None (the checkpoint's value), a value (0 too) arrives;
+    """tree.margin / add_margin / merge_margin / delete_margin / min_cut_step: unset stays None (the checkpoint's value), a value (0 too) arrives;
     split_pool and foreground_gate: unset is the engine's default."""
     from rice_client import build_request
     from service.proto_codec import request_parts
 
-    rules = {"margin": -0.25, "add_margin": 0.5, "min_cut_step": 0.0, "split_pool": 3, "foreground_gate": 0.0}
+    rules = {"margin": -0.25, "add_margin": 0.5, "merge_margin": 0.0, "delete_margin": 0.75, "min_cut_step": 0.0,
+             "split_pool": 3, "foreground_gate": 0.0}
     unset = {"split_pool": 1, "foreground_gate": 0.5}
     for opts in ({"tree": rules}, {"tree": {"margin": 0.1}}, {}):
         rest = decode(opts=opts).params
@@ -142,9 +143,10 @@ def test_acceptance_rules_reach_refine_params_from_json_and_protobuf() -> None:
         grpc_blobs, grpc_opts = request_parts(msg)
         grpc = decode_request(grpc_blobs, grpc_opts, S, prefix="").params
         for p in (rest, grpc):
-            got = (p.margin, p.add_margin, p.min_cut_step, p.split_pool, p.foreground_gate)
+            got = tuple(getattr(p, k) for k in rules)
             assert got == tuple(opts.get("tree", {}).get(k, unset.get(k)) for k in rules), opts
-    for field, value in (("margin", 1.01), ("margin", -2), ("add_margin", 3), ("min_cut_step", -0.001),
+    for field, value in (("margin", 1.01), ("margin", -2), ("add_margin", 3), ("merge_margin", -1.5),
+                         ("delete_margin", "high"), ("min_cut_step", -0.001),
                          ("min_cut_step", 1.5), ("margin", "high"), ("add_margin", True), ("min_cut_step", float("inf")),
                          ("split_pool", 0), ("split_pool", 6), ("split_pool", 1.5), ("foreground_gate", -0.1),
                          ("foreground_gate", 1.5)):

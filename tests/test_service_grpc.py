@@ -109,11 +109,12 @@ def test_stream_in_order_with_per_frame_errors(stub, frame) -> None:
     (lambda r: r.tree.ops.append("explode"), "tree.ops.0"),
     (lambda r: setattr(r.tree, "margin", -1.5), "tree.margin"),
     (lambda r: setattr(r.tree, "add_margin", float("nan")), "tree.add_margin"),
+    (lambda r: setattr(r.tree, "delete_margin", 1.5), "tree.delete_margin"),
     (lambda r: setattr(r.tree, "min_cut_step", 2.0), "tree.min_cut_step"),
     (lambda r: setattr(r, "request_id", "bad id with spaces"), "request_id"),
     (lambda r: r.foreground.CopyFrom(pb.Image(encoding=pb.Image.PNG, data=b"\0" * (MAX_PAYLOAD + 10))), "payload"),
 ], ids=["corrupt_rgb", "no_initial", "no_intrinsics", "raw_size", "raw_dtype", "deadline", "ops", "margin",
-        "add_margin", "min_cut_step", "request_id", "oversize"])
+        "add_margin", "delete_margin", "min_cut_step", "request_id", "oversize"])
 def test_invalid_argument_names_the_field(stub, server, frame, mutate, field) -> None:
     pool = server.server.pool
     accepted = pool.counters["accepted"]

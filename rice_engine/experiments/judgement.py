@@ -62,6 +62,10 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
     p = refiner.resolve_params(params, estimated_foreground=foreground == "estimate")
     margin = p.margin or 0.0
     add_margin = margin if p.add_margin is None else p.add_margin
+    merge_margin = margin if p.merge_margin is None else p.merge_margin
+    delete_margin = margin if p.delete_margin is None else p.delete_margin
+    margin_of = {"add": add_margin, "add-deletenet": add_margin, "merge": merge_margin, "merge-splitnet": merge_margin,
+                 "delete": delete_margin, "deletenet": delete_margin}
     rng = np.random.default_rng(seed)
     wins: dict[str, list[bool]] = {k: [] for k in KINDS + PROPOSAL_KINDS}
     improving: dict[str, int] = dict.fromkeys(PROPOSAL_KINDS, 0)
@@ -99,7 +103,7 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
             if kind in improving and t > true[0]:
                 improving[kind] += 1
                 continue
-            wins[kind].append(bool(s <= sgs[0] + (add_margin if kind in ("add", "add-deletenet") else margin)))
+            wins[kind].append(bool(s <= sgs[0] + margin_of.get(kind, margin)))
             gaps[kind].append(float(s - sgs[0]))
         per_frame.append(row)
     from scipy.stats import spearmanr
@@ -107,7 +111,8 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
     rho = spearmanr(all_sgs, all_true).statistic if len(all_sgs) > 2 else float("nan")
     flat = [w for k in wins for w in wins[k]]
     mistakes = [w for k in KINDS for w in wins[k]]
-    return {"margin": margin, "add_margin": add_margin, "min_cut_step": p.min_cut_step, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
+    return {"margin": margin, "add_margin": add_margin, "merge_margin": merge_margin,
+            "delete_margin": delete_margin, "min_cut_step": p.min_cut_step, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
             "repeats": repeats,
             "kinds": {k: {"pairs": len(v), "truth_wins": float(np.mean(v)) if v else float("nan"),
                           "median_gap": float(np.median(gaps[k])) if gaps[k] else float("nan")}
@@ -121,7 +126,9 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
 
 def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:
     lines = [f"### Prefers the truth ({r['frames']} frames, foreground: {r['foreground']}, "
-             f"margin {r['margin']:.3f}, add margin {r.get('add_margin', r['margin']):.3f}, surface step "
+             f"margin {r['margin']:.3f}, add margin {r.get('add_margin', r['margin']):.3f}, "
+             f"merge margin {r.get('merge_margin', r['margin']):.3f}, delete margin "
+             f"{r.get('delete_margin', r['margin']):.3f}, surface step "
              f"{1000 * (r.get('min_cut_step') or 0):.0f} mm, threshold {r['threshold']:.2f})", "",
              "| candidate | pairs | truth wins | median SGS-Net gap (candidate − truth) |", "|---|---|---|---|"]
     for k, v in r["kinds"].items():

@@ -24,7 +24,7 @@ from .images import decode_labels, decode_png, encode_png, npy_bytes, sniff
 ImageInput = Union[np.ndarray, str, Path, bytes]
 DEFAULT_DEPTH_SCALE = 0.001  # metres per depth PNG unit (millimetres), the server's default
 TREE_FIELDS = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs", "margin",
-               "add_margin", "min_cut_step", "split_pool", "foreground_gate")
+               "add_margin", "merge_margin", "delete_margin", "min_cut_step", "split_pool", "foreground_gate")
 BUDGET_FIELDS = ("max_nodes", "max_edges", "deadline_ms")
 _ENGINE_ONLY = ("cache",)  # RefineParams fields that change how the engine works, never its result
 
@@ -153,8 +153,9 @@ def build_options(*, intrinsics: Any = None, depth_scale: Optional[float] = None
     """The JSON ``params`` object (the same shape as the protobuf request's fields).
 
     ``params``: a dict of tree / budget fields (``iterations``, ``branch``, ``perturbations``,
-    ``threshold``, ``ops``, ``min_size``, ``use_sgs``, ``margin``, ``add_margin``, ``min_cut_step``,
-    ``split_pool``, ``foreground_gate``, ``max_nodes``, ``max_edges``, ``deadline_ms``, ``seed``), or a ``RefineParams``.
+    ``threshold``, ``ops``, ``min_size``, ``use_sgs``, ``margin``, ``add_margin``, ``merge_margin``,
+    ``delete_margin``, ``min_cut_step``, ``split_pool``, ``foreground_gate``, ``max_nodes``, ``max_edges``,
+    ``deadline_ms``, ``seed``), or a ``RefineParams``.
     """
     d: dict[str, Any] = {}
     if request_id:

@@ -63,7 +63,7 @@ class Intrinsics(_message.Message):
     def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ...) -> None: ...
 
 class TreeParams(_message.Message):
-    __slots__ = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs", "margin", "add_margin", "min_cut_step", "split_pool", "foreground_gate")
+    __slots__ = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs", "margin", "add_margin", "min_cut_step", "split_pool", "foreground_gate", "merge_margin", "delete_margin")
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     BRANCH_FIELD_NUMBER: _ClassVar[int]
     PERTURBATIONS_FIELD_NUMBER: _ClassVar[int]
@@ -76,6 +76,8 @@ class TreeParams(_message.Message):
     MIN_CUT_STEP_FIELD_NUMBER: _ClassVar[int]
     SPLIT_POOL_FIELD_NUMBER: _ClassVar[int]
     FOREGROUND_GATE_FIELD_NUMBER: _ClassVar[int]
+    MERGE_MARGIN_FIELD_NUMBER: _ClassVar[int]
+    DELETE_MARGIN_FIELD_NUMBER: _ClassVar[int]
     iterations: int
     branch: int
     perturbations: int
@@ -88,7 +90,9 @@ class TreeParams(_message.Message):
     min_cut_step: float
     split_pool: int
     foreground_gate: float
-    def __init__(self, iterations: _Optional[int] = ..., branch: _Optional[int] = ..., perturbations: _Optional[int] = ..., threshold: _Optional[float] = ..., ops: _Optional[_Iterable[str]] = ..., min_size: _Optional[int] = ..., use_sgs: _Optional[bool] = ..., margin: _Optional[float] = ..., add_margin: _Optional[float] = ..., min_cut_step: _Optional[float] = ..., split_pool: _Optional[int] = ..., foreground_gate: _Optional[float] = ...) -> None: ...
+    merge_margin: float
+    delete_margin: float
+    def __init__(self, iterations: _Optional[int] = ..., branch: _Optional[int] = ..., perturbations: _Optional[int] = ..., threshold: _Optional[float] = ..., ops: _Optional[_Iterable[str]] = ..., min_size: _Optional[int] = ..., use_sgs: _Optional[bool] = ..., margin: _Optional[float] = ..., add_margin: _Optional[float] = ..., min_cut_step: _Optional[float] = ..., split_pool: _Optional[int] = ..., foreground_gate: _Optional[float] = ..., merge_margin: _Optional[float] = ..., delete_margin: _Optional[float] = ...) -> None: ...
 
 class Budget(_message.Message):
     __slots__ = ("max_nodes", "max_edges", "deadline_ms")
