@@ -49,8 +49,15 @@ def audit(refiner: Refiner, frames: list, methods: list[str], foreground: str, p
                 res = refiner.refine(frame, init, foreground=frame_foreground(foreground, gt),
                                      params=replace(params, seed=0), keep_tree=True)
                 kept_ids = {id(n) for n in res.tree.nodes}
+                target: dict[int, float] = {}  # per node: a parent has several children
+
+                def true_score(node) -> float:
+                    if id(node) not in target:
+                        target[id(node)] = graph_score_target(node.graph.labels, gt)
+                    return target[id(node)]
+
                 for parent, child in children(res.tree):
-                    change = graph_score_target(child.graph.labels, gt) - graph_score_target(parent.graph.labels, gt)
+                    change = true_score(child) - true_score(parent)
                     rows.append((child.op, method, name, child.score - parent.score, change, id(child) in kept_ids))
                 bar.update(1)
     return rows

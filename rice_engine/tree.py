@@ -113,9 +113,6 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     enc = ctx.enc
     stats = TreeStats()
     use_sgs = p.use_sgs
-    margin = p.margin or 0.0  # unresolved (None): the paper's strict comparison
-    op_margin = {op: margin if getattr(p, f"{op}_margin") is None else getattr(p, f"{op}_margin")
-                 for op in ("add", "merge", "delete")}
     # Uncached mode reproduces the reference implementation's work pattern as the baseline: every
     # graph built and encoded from scratch, all SO-Nets run on each expanded leaf, the parent
     # re-scored in each comparison. The results are the same as in cached mode (asserted by the tests).
@@ -185,7 +182,7 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             else:
                 scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
             for (op, child), s in zip(children, scores):
-                if use_sgs and not s > leaf.score + op_margin.get(op, margin):
+                if use_sgs and not s > leaf.score + p.margin_for(op):
                     stats.rejected += 1
                     rejected.add(child.keyset)
                     tree.rejected.append(TreeNode(child, s, leaf_id, op, leaf.depth + 1))

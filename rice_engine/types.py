@@ -271,6 +271,13 @@ class RefineParams:
         self.use_sgs = bool(self.use_sgs)
         return self
 
+    def margin_for(self, op: str) -> float:
+        """How far SGS-Net must score a child made by ``op`` above its parent: the op's own margin
+        (``add_margin``, ``merge_margin``, ``delete_margin``) if set, else ``margin`` (unset: 0, the
+        paper's strict comparison)."""
+        own = getattr(self, f"{op}_margin", None) if op in ("add", "merge", "delete") else None
+        return float(own if own is not None else (self.margin or 0.0))
+
     def clamped(self, *, max_nodes: int, max_edges: int, max_deadline_ms: Optional[float],
                 max_iterations: int = 10, max_branch: int = 10, max_perturbations: int = 10) -> tuple["RefineParams", list[str]]:
         """A copy within server limits, and a note for every field that was lowered."""

@@ -652,6 +652,9 @@ def test_delete_margin_resolves_from_the_checkpoint_else_the_margin(refiner):
     assert plain.resolve_params(RefineParams()).delete_margin == 0.03
     with pytest.raises(InputError, match="params.delete_margin"):
         RefineParams(delete_margin=1.5)
+    p = RefineParams(margin=0.03, merge_margin=0.2)
+    assert (p.margin_for("merge"), p.margin_for("delete"), p.margin_for("split")) == (0.2, 0.03, 0.03)
+    assert RefineParams().margin_for("add") == 0.0  # nothing set: the paper's strict comparison
 
 
 @pytest.mark.parametrize("op", ["delete", "split"])

@@ -11,7 +11,7 @@ them) is scored beside
   whose SO-Net score reaches the threshold.
 
 The truth *wins* a pair when the search would keep it: the candidate does not score more than
-``margin`` (``add_margin`` for added masks) above it (the tree's acceptance rule). SplitNet's
+``margin`` (``add_margin`` / ``merge_margin`` / ``delete_margin`` for those ops) above it (the tree's acceptance rule). SplitNet's
 proposals are those that pass the surface-step check (``min_cut_step``); the line splits are
 judged by SGS-Net alone. Proposals that truly improve on the kept
 truth (it can lack an object under ``min_size`` px, which Add may restore) are counted apart and
@@ -60,12 +60,6 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
     from ..tree import score_graphs
 
     p = refiner.resolve_params(params, estimated_foreground=foreground == "estimate")
-    margin = p.margin or 0.0
-    add_margin = margin if p.add_margin is None else p.add_margin
-    merge_margin = margin if p.merge_margin is None else p.merge_margin
-    delete_margin = margin if p.delete_margin is None else p.delete_margin
-    margin_of = {"add": add_margin, "add-deletenet": add_margin, "merge": merge_margin, "merge-splitnet": merge_margin,
-                 "delete": delete_margin, "deletenet": delete_margin}
     rng = np.random.default_rng(seed)
     wins: dict[str, list[bool]] = {k: [] for k in KINDS + PROPOSAL_KINDS}
     improving: dict[str, int] = dict.fromkeys(PROPOSAL_KINDS, 0)
@@ -103,7 +97,7 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
             if kind in improving and t > true[0]:
                 improving[kind] += 1
                 continue
-            wins[kind].append(bool(s <= sgs[0] + margin_of.get(kind, margin)))
+            wins[kind].append(bool(s <= sgs[0] + p.margin_for(_OP_OF.get(kind, kind))))
             gaps[kind].append(float(s - sgs[0]))
         per_frame.append(row)
     from scipy.stats import spearmanr
@@ -111,8 +105,8 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
     rho = spearmanr(all_sgs, all_true).statistic if len(all_sgs) > 2 else float("nan")
     flat = [w for k in wins for w in wins[k]]
     mistakes = [w for k in KINDS for w in wins[k]]
-    return {"margin": margin, "add_margin": add_margin, "merge_margin": merge_margin,
-            "delete_margin": delete_margin, "min_cut_step": p.min_cut_step, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
+    return {"margin": p.margin_for("split"), "add_margin": p.margin_for("add"), "merge_margin": p.margin_for("merge"),
+            "delete_margin": p.margin_for("delete"), "min_cut_step": p.min_cut_step, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
             "repeats": repeats,
             "kinds": {k: {"pairs": len(v), "truth_wins": float(np.mean(v)) if v else float("nan"),
                           "median_gap": float(np.median(gaps[k])) if gaps[k] else float("nan")}
