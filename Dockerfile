@@ -13,11 +13,19 @@
 # variables (service/config.py); tests/test_deploy.py checks all of this and lints
 # this file with hadolint.
 
+# CPU base. `make image-test` passes a debootstrapped Debian bookworm rootfs with Python 3.11
+# here where no image registry answers (deploy/image_test.py).
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 # torch's CUDA wheel brings its own CUDA/cuDNN libraries (nvidia-* wheels), so the
-# official CUDA image's `base` flavour (driver hooks, cudart) is all the GPU stage needs;
-# keep its CUDA major equal to the wheel's (python -c 'import torch; print(torch.version.cuda)').
-ARG CUDA_IMAGE=nvidia/cuda:12.8.1-base-ubuntu24.04
+# official CUDA image's `base` flavour (driver hooks, cudart) is all the GPU stage needs.
+# Its CUDA version must be the wheel's: PyPI's torch==2.13.0 is a CUDA 13.0 build
+# (cuda-toolkit 13.0.3, nvidia-*-cu13), which needs an NVIDIA driver >= 580 on the host; this
+# base sets NVIDIA_REQUIRE_CUDA=cuda>=13.0, so on an older driver the container runtime refuses
+# to start the container (instead of a container whose torch sees no GPU). deploy/validate.py
+# checks the two versions agree. For hosts with driver 525-579 build the CUDA 12 pair:
+#   --build-arg CUDA_IMAGE=nvidia/cuda:12.8.1-base-ubuntu24.04 \
+#   --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128   (driver >= 570; cu126 for >= 525)
+ARG CUDA_IMAGE=nvidia/cuda:13.0.3-base-ubuntu24.04
 # Keep equal to TORCH_PIN in the Makefile (checked by tests/test_deploy.py).
 ARG TORCH_PIN=torch==2.13.0
 # 1: fail the build if rice_engine/weights/ holds no checkpoint (the service would run
@@ -38,6 +46,12 @@ ARG TORCH_PIN
 ARG REQUIRE_WEIGHTS
 # PyTorch's CPU wheel index (torch==2.13.0 → 2.13.0+cpu, no CUDA libraries).
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+# Optional extra pip sources for this stage (a mirror, a machine's local wheels); unset, pip uses
+# PyPI (and TORCH_INDEX_URL for torch). pip reads them from the environment of each RUN below.
+# `make image-test` serves the host's CPU torch wheel as a one-wheel TORCH_INDEX_URL and its local
+# indexes through these, on 127.0.0.1 with `--network host` (deploy/image_test.py).
+ARG PIP_EXTRA_INDEX_URL
+ARG PIP_FIND_LINKS
 # Like the Makefile: current pip, then the pinned torch.
 # hadolint ignore=DL3013
 RUN python -m venv /opt/venv \
@@ -83,7 +97,7 @@ RUN apt-get update \
 FROM gpu-base AS gpu-build
 ARG TORCH_PIN
 ARG REQUIRE_WEIGHTS
-# PyPI's Linux x86_64 torch wheel is the CUDA build.
+# PyPI's Linux x86_64 torch wheel is the CUDA build (2.13.0: CUDA 13.0; see CUDA_IMAGE).
 ARG TORCH_INDEX_URL=https://pypi.org/simple
 # Like the Makefile: current pip, then the pinned torch.
 # hadolint ignore=DL3013

@@ -39,7 +39,8 @@ services:
       target: gpu
     environment:
       <<: *rice-env
-      # one worker per visible GPU
+      # one worker per visible GPU; a CPU fallback is logged as a warning with its reason (the
+      # image needs an NVIDIA driver >= 580 on the host: docker refuses to start it on older ones)
       RICE_DEVICES: auto
       RICE_WORKERS_PER_DEVICE: "1"
     deploy:

@@ -12,9 +12,15 @@ checks). What is checked:
   lets in what is copied (and the shipped weights), keeps ``.venv``/``.git`` out.
 - ``deploy/docker-compose.yml`` + ``deploy/prometheus.yml``: GPU reservation, a CPU
   profile, Prometheus scraping the REST port, stop grace ≥ drain.
+- The GPU image's CUDA version (its ``nvidia/cuda`` base) against the CUDA version of the
+  torch wheel it installs (PyPI's by pin, ``TORCH_WHEEL_CUDA``, or the ``cuXYZ`` of a PyTorch
+  index): the same major, and the base no newer (it makes the container runtime refuse drivers
+  older than its own CUDA needs).
 - ``deploy/k8s``: every manifest against the Kubernetes JSON schemas (strict), and
   probes, ports, GPU request, grace period vs drain, Services, HPA vs the Prometheus
-  adapter rule vs the metrics ``service/metrics.py`` really exports, PDB.
+  adapter rule vs the metrics ``service/metrics.py`` really exports, PDB; GPU scheduling:
+  a ``runtimeClassName`` and a node affinity that asks for a driver new enough for the
+  image's CUDA (GPU Feature Discovery's driver-version labels).
 - Everywhere: each ``RICE_*`` name is a field of ``service.config.Settings`` and each
   value parses as that field; ports are the ones the resulting settings serve.
 """
@@ -47,6 +53,16 @@ SHUTDOWN_MARGIN_S = 10.0
 PLUMBING_ENV = frozenset({"PATH", "VIRTUAL_ENV", "PYTHONDONTWRITEBYTECODE", "PYTHONUNBUFFERED"})
 RICE_TOKEN = re.compile(r"\bRICE_[A-Z0-9_]*[A-Z0-9]\b")
 GPU_RESOURCE = "nvidia.com/gpu"
+# The CUDA version (major.minor) of PyPI's Linux x86_64 torch wheel, by pin. Read from the
+# wheel's metadata, no download: `pip install --dry-run --no-deps --ignore-installed --report
+# r.json torch==X` and its requires_dist (torch 2.13.0: cuda-toolkit==13.0.3, nvidia-*-cu13).
+# A new pin needs its row here, or the check says so.
+TORCH_WHEEL_CUDA = {"torch==2.13.0": "13.0"}
+# The oldest Linux driver branch (major) that runs each CUDA major (NVIDIA's minor-version
+# compatibility): what the Kubernetes node affinity must ask for.
+MIN_DRIVER_MAJOR = {11: 450, 12: 525, 13: 580}
+# GPU Feature Discovery's labels for the driver's major version (current, then older releases)
+DRIVER_MAJOR_LABELS = ("nvidia.com/cuda.driver-version.major", "nvidia.com/cuda.driver.major")
 
 
 class ToolMissing(RuntimeError):
@@ -291,6 +307,73 @@ def check_dockerfile(dockerfile: Path, makefile: Path) -> list[str]:
             problems += check_install_recipe(_chain(stages, b.name), global_args, pin, f"{where} stage {b.name}")
     problems += scan_rice_names(dockerfile)
     return problems
+
+
+def cuda_of_image(base: str) -> Optional[tuple[int, int]]:
+    """(major, minor) of an ``nvidia/cuda:13.0.3-base-…`` or ``pytorch/pytorch:…-cuda12.8-…`` image."""
+    m = re.search(r"nvidia/cuda:(\d+)\.(\d+)", base) or re.search(r"-cuda(\d+)\.(\d+)", base)
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
+def cuda_of_torch_wheel(pin: str, index_url: str) -> tuple[Optional[tuple[int, int]], str]:
+    """(major, minor) of the torch wheel ``pip install --index-url INDEX PIN`` installs on Linux
+    x86_64, and where that came from (None with the reason when unknown)."""
+    m = re.search(r"/whl/cu(\d+)(\d)/?$", index_url)
+    if m:
+        return (int(m.group(1)), int(m.group(2))), f"the PyTorch index {index_url}"
+    if re.search(r"/whl/cpu/?$", index_url):
+        return None, f"{index_url} is the CPU-only index: the GPU image would run on the CPU"
+    cuda = TORCH_WHEEL_CUDA.get(pin)
+    if cuda is None:
+        return None, (f"the CUDA version of PyPI's {pin} wheel is not known: add it to TORCH_WHEEL_CUDA in "
+                      "deploy/validate.py (from the wheel's requires_dist: pip install --dry-run --no-deps --report)")
+    major, minor = (int(v) for v in cuda.split("."))
+    return (major, minor), f"PyPI's {pin} wheel"
+
+
+def gpu_image_cuda(dockerfile: Path) -> Optional[tuple[int, int]]:
+    """The CUDA version of the Dockerfile's ``gpu`` target base (None if it has none)."""
+    global_args, stages = parse_dockerfile(dockerfile.read_text())
+    if "gpu" not in {s.name for s in stages}:
+        return None
+    return cuda_of_image(_chain(stages, "gpu")[0].base)
+
+
+def check_gpu_cuda(dockerfile: Path, makefile: Path) -> list[str]:
+    """The GPU image's CUDA base against the CUDA build of the torch wheel its recipe installs."""
+    where = _rel(dockerfile)
+    global_args, stages = parse_dockerfile(dockerfile.read_text())
+    if "gpu" not in {s.name for s in stages}:
+        return []
+    chain = _chain(stages, "gpu")
+    base = chain[0].base
+    image = cuda_of_image(base)
+    if image is None:
+        return [f"{where}: cannot read the CUDA version of the gpu base {base!r} (nvidia/cuda:X.Y.Z-…)"]
+    # the stage that installs torch: the one the gpu target copies its venv from (else the target)
+    froms = [i.args.split()[0].split("=", 1)[1] for st in chain for i in st.instrs
+             if i.cmd == "COPY" and i.args.startswith("--from=")]
+    builder = next((f for f in froms if f in {st.name for st in stages}), "gpu")
+    args: dict[str, str] = dict(global_args)
+    for st in _chain(stages, builder):
+        for i in st.instrs:
+            if i.cmd == "ARG" and "=" in i.args:
+                k, v = i.args.split("=", 1)
+                args[k.strip()] = _expand(v.strip().strip('"'), args)
+    pin = args.get("TORCH_PIN") or makefile_torch_pin(makefile) or ""
+    index = args.get("TORCH_INDEX_URL", "https://pypi.org/simple")
+    wheel, source = cuda_of_torch_wheel(pin, index)
+    if wheel is None:
+        return [f"{where}: target gpu: {source}"]
+    fmt = lambda v: f"{v[0]}.{v[1]}"  # noqa: E731
+    if image[0] != wheel[0]:
+        return [f"{where}: target gpu is based on CUDA {fmt(image)} ({base}) but installs {source}, a CUDA "
+                f"{fmt(wheel)} build: the CUDA majors differ (on a driver older than CUDA {fmt(wheel)} needs, "
+                f">= {MIN_DRIVER_MAJOR.get(wheel[0], '?')}, the container starts and torch sees no GPU)"]
+    if image[1] > wheel[1]:
+        return [f"{where}: target gpu is based on CUDA {fmt(image)} ({base}), newer than {source}'s CUDA "
+                f"{fmt(wheel)}: the base would refuse drivers the wheel runs on"]
+    return []
 
 
 def hadolint_binary() -> Optional[str]:
@@ -565,10 +648,51 @@ def adapter_metric_names(values: Path, metrics_py: Path) -> tuple[set[str], list
     return names, problems
 
 
+def _driver_floor(term: Mapping[str, Any]) -> Optional[int]:
+    """The smallest driver major a node-selector term admits, from a driver-version label (None: the
+    term does not constrain the driver)."""
+    floor = None
+    for e in term.get("matchExpressions") or []:
+        if e.get("key") not in DRIVER_MAJOR_LABELS:
+            continue
+        try:
+            vals = [int(v) for v in e.get("values") or []]
+        except ValueError:
+            continue
+        op = e.get("operator")
+        f = (vals[0] + 1) if op == "Gt" and len(vals) == 1 else (min(vals) if op == "In" and vals else None)
+        if f is not None:
+            floor = f if floor is None else max(floor, f)
+    return floor
+
+
+def check_gpu_scheduling(where: str, spec: Mapping[str, Any], image_cuda: Optional[tuple[int, int]]) -> list[str]:
+    """A GPU pod: the NVIDIA runtime class, and nodes whose driver runs the image's CUDA."""
+    problems = []
+    if not spec.get("runtimeClassName"):
+        problems.append(f"{where}: no runtimeClassName (the NVIDIA container runtime, e.g. `nvidia`, mounts the "
+                        "driver into the container; without it torch sees no GPU)")
+    need = MIN_DRIVER_MAJOR.get(image_cuda[0]) if image_cuda else None
+    terms = ((((spec.get("affinity") or {}).get("nodeAffinity") or {})
+              .get("requiredDuringSchedulingIgnoredDuringExecution") or {}).get("nodeSelectorTerms") or [])
+    floors = [_driver_floor(t) for t in terms]
+    cuda = f"CUDA {image_cuda[0]}.{image_cuda[1]}" if image_cuda else "the image's CUDA"
+    if not terms or any(f is None for f in floors):
+        problems.append(f"{where}: no required node affinity on the driver version ({' or '.join(DRIVER_MAJOR_LABELS)}"
+                        f" in every nodeSelectorTerm): {cuda} needs driver >= {need or '?'}, older nodes would "
+                        "start the pod without a usable GPU")
+    elif need is not None and min(floors) < need:
+        problems.append(f"{where}: node affinity admits drivers from {min(floors)}, but {cuda} needs driver >= {need}")
+    return problems
+
+
 def check_k8s(k8s_dir: Path, metrics_py: Path, adapter_values: Path,
-              versions: Iterable[str] = K8S_VERSIONS, schemas: bool = True) -> list[str]:
+              versions: Iterable[str] = K8S_VERSIONS, schemas: bool = True,
+              dockerfile: Optional[Path] = None) -> list[str]:
     manifests = load_manifests(k8s_dir)
     problems: list[str] = []
+    dockerfile = dockerfile if dockerfile is not None else k8s_dir.parents[1] / "Dockerfile"
+    image_cuda = gpu_image_cuda(dockerfile) if dockerfile.is_file() else None
     if schemas:
         problems += schema_problems(manifests, versions)
     for f in {f for f, _ in manifests} | {adapter_values}:
@@ -672,6 +796,8 @@ def check_k8s(k8s_dir: Path, metrics_py: Path, adapter_values: Path,
         gpus = int(lim.get(GPU_RESOURCE, 0))
         if gpus < 1:
             problems.append(f"{where}: requests no {GPU_RESOURCE} (resources.limits)")
+        else:
+            problems += check_gpu_scheduling(where, spec, image_cuda)
         if settings.devices == "cpu":
             problems.append(f"{where}: RICE_DEVICES=cpu on a GPU Deployment")
         elif settings.devices != "auto" and len(settings.device_list()) > max(gpus, 1):
@@ -739,6 +865,7 @@ def check_k8s(k8s_dir: Path, metrics_py: Path, adapter_values: Path,
 def check_all(root: Path = ROOT, lint: bool = True, schemas: bool = True) -> list[str]:
     deploy = root / "deploy"
     problems = check_dockerfile(root / "Dockerfile", root / "Makefile")
+    problems += check_gpu_cuda(root / "Dockerfile", root / "Makefile")
     problems += check_dockerignore(root / ".dockerignore", root / "Dockerfile")
     problems += check_compose(deploy / "docker-compose.yml", deploy / "prometheus.yml", root / "Dockerfile")
     problems += check_k8s(deploy / "k8s", root / "service" / "metrics.py",

@@ -1,7 +1,8 @@
 """RICE: refine instance masks of unseen objects in cluttered RGB-D scenes (CoRL 2021).
 
 The engine is numpy in, numpy out. ``Refiner`` (which imports torch) is loaded
-lazily so that light users of the types (the API process) stay light.
+lazily so that light users of the types (the API process) stay light; so is
+``io``, the image I/O module (``rice_engine.image_io``) under its old name.
 """
 
 from .types import (ALL_OPS, Frame, InputError, Intrinsics, MissedRegion, ObjectInfo, RefineParams, RefineResult,
@@ -18,4 +19,8 @@ def __getattr__(name: str):
         from .refiner import Refiner
 
         return Refiner
+    if name == "io":  # the image I/O module's old name (rice_engine/image_io.py; not named like the stdlib's io)
+        from . import image_io
+
+        return image_io
     raise AttributeError(f"module 'rice_engine' has no attribute {name!r}")

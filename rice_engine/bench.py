@@ -11,6 +11,7 @@ initial segmentation, so the tree has real work to do.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import platform
 import resource
@@ -104,45 +105,75 @@ def _summary(results: list) -> dict[str, Any]:
             "stages_p50": {**{s: _pct(v, 50) for s, v in stages.items()}, "bookkeeping": _pct(other, 50)},
             "graphs": int(np.median([r.stats.graphs for r in results])), "nodes": res.stats.nodes,
             "edges": res.stats.edges, "crops_encoded": int(res.stats.cache_misses),
-            "accepted": res.stats.accepted, "labels": res.labels, "score": res.score}
+            "accepted": res.stats.accepted, "labels": res.labels, "score": res.score,
+            "labels_sha1": hashlib.sha1(np.ascontiguousarray(res.labels).tobytes()).hexdigest()}
+
+
+def _fp32_precision() -> dict[str, str]:
+    """How float32 matrix products and convolutions run on CUDA: "ieee" (full fp32) or "tf32"."""
+    import torch
+
+    conv = getattr(torch.backends.cudnn, "conv", None)
+    if hasattr(torch.backends.cuda.matmul, "fp32_precision") and conv is not None:
+        return {"matmul": str(torch.backends.cuda.matmul.fp32_precision), "cudnn_conv": str(conv.fp32_precision)}
+    return {"matmul": "tf32" if torch.backends.cuda.matmul.allow_tf32 else "ieee",
+            "cudnn_conv": "tf32" if torch.backends.cudnn.allow_tf32 else "ieee"}
+
+
+def _sync(device) -> None:
+    import torch
+
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
 
 
 def count_flops(refiner, frame: Frame, crops: int) -> dict[str, float]:
-    """FLOPs of the backbone on the frame and of one crop through the encoder + SplitNet."""
+    """FLOPs of the backbone on the frame and of one crop through the encoder + SplitNet, and the
+    floor they set at the GEMM rate measured on the refiner's device (synchronised on a GPU)."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     nets = refiner.nets
     s = nets.cfg.crop
+    dev = torch.device(refiner.device)
     with torch.inference_mode():
-        x = torch.from_numpy(np.ascontiguousarray(frame.rgb.transpose(2, 0, 1))).float()[None]
+        x = torch.from_numpy(np.ascontiguousarray(frame.rgb.transpose(2, 0, 1))).to(dev, torch.float32)[None]
         with FlopCounterMode(display=False) as fc:
             nets.frame_features(x)
         bb = fc.get_total_flops()
         with FlopCounterMode(display=False) as fc:
-            nets.encode(torch.zeros(1, nets.cfg.feat_channels, s, s), torch.zeros(1, 3, s, s),
-                        torch.zeros(1, 1, s, s), need_split=True)
+            nets.encode(torch.zeros(1, nets.cfg.feat_channels, s, s, device=dev), torch.zeros(1, 3, s, s, device=dev),
+                        torch.zeros(1, 1, s, s, device=dev), need_split=True)
         crop = fc.get_total_flops()
-        a = torch.randn(1024, 1024)
+        n = 1024 if dev.type == "cpu" else 4096  # a GPU needs a larger product to reach its rate
+        reps = 20
+        a = torch.randn(n, n, device=dev)
         torch.mm(a, a)
+        _sync(dev)
         t = time.perf_counter()
-        for _ in range(20):
+        for _ in range(reps):
             torch.mm(a, a)
-        gemm = 20 * 2 * 1024 ** 3 / (time.perf_counter() - t)
+        _sync(dev)
+        gemm = reps * 2 * n ** 3 / (time.perf_counter() - t)
     total = bb + crops * crop
     return {"backbone_flops": float(bb), "crop_flops": float(crop), "crops": crops, "total_flops": float(total),
-            "gemm_flops_per_s": float(gemm), "floor_s": float(total / gemm)}
+            "gemm_flops_per_s": float(gemm), "gemm_size": n, "gemm_device": str(dev), "floor_s": float(total / gemm)}
 
 
 def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5, sweep: bool = True,
-              threads: Optional[int] = None, device: str = "cpu", threshold: Optional[float] = None) -> dict[str, Any]:
+              threads: Optional[int] = None, device: str = "cpu", threshold: Optional[float] = None,
+              size: tuple[int, int] = (640, 480)) -> dict[str, Any]:
+    """``size``: (width, height) of the reference frame."""
     from .data.perturb import simulate_initial
     from .refiner import Refiner
 
     refiner = Refiner.load(weights, device=device, threads=threads)
+    refiner.sync_timers = True  # each stage's GPU time is charged to that stage
     import torch
 
-    frame, gt = bench_scene(objects, 0)
+    w, h = size
+    frame, gt = bench_scene(objects, 0, h, w)
     initial = simulate_initial(gt, "uoisnet3d", seed=0)
     # the paper's acceptance rule (any improvement, no surface check): the search the reference
     # implementation runs, whatever a checkpoint's calibrated margins would keep of it (with the
@@ -151,8 +182,11 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
                                                 delete_margin=0.0, min_cut_step=0.0))
     out: dict[str, Any] = {"threshold": ref.threshold, "rules": "paper (every margin 0, no surface check)", "machine": {"platform": platform.platform(), "processor": platform.processor(),
                                        "torch": torch.__version__, "threads": torch.get_num_threads(),
-                                       "device": refiner.device},
-                           "model_version": refiner.version, "objects": objects,
+                                       "device": refiner.device, "torch_cuda": torch.version.cuda,
+                                       "gpu": (torch.cuda.get_device_name(torch.device(refiner.device))
+                                               if torch.device(refiner.device).type == "cuda" else None),
+                                       "fp32_precision": _fp32_precision()},
+                           "model_version": refiner.version, "objects": objects, "size": [w, h],
                            "initial_objects": int(len(np.unique(initial)) - 1)}
     modes = time_modes(refiner, frame, initial, {"cached": ref, "uncached": replace(ref, cache=False)}, repeats)
     cached, uncached = modes["cached"], modes["uncached"]
@@ -199,7 +233,7 @@ def format_report(r: dict[str, Any]) -> str:
     ref = r["reference"]
     lines = [f"engine benchmark — {r['machine']['platform']}, torch {r['machine']['torch']}, "
              f"{r['machine']['threads']} threads, {r['machine']['device']}, weights {r['model_version']}",
-             f"reference case: 640×480, {r['objects']} objects ({r['initial_objects']} initial masks), K=3 B=3, 350/1750, "
+             f"reference case: {'×'.join(str(v) for v in r.get('size', (640, 480)))}, {r['objects']} objects ({r['initial_objects']} initial masks), K=3 B=3, 350/1750, "
              f"threshold {r['threshold']}, acceptance: {r.get('rules', 'checkpoint')}",
              "", f"{'mode':<10}{'p50 s':>8}{'p90 s':>8}{'graphs':>8}{'crops':>7}  " + " ".join(f"{s[:10]:>10}" for s in STAGES + ('bookkeeping',))]
     for mode in ("cached", "uncached"):
@@ -225,6 +259,39 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def run_devices(devices: list[str], **kw: Any) -> dict[str, Any]:
+    """:func:`run_bench` on each device in turn (same frame, seed and parameters), and whether the
+    devices agree: the same labels in both modes on every device."""
+    runs: dict[str, Any] = {}
+    for d in devices:  # a device named twice (cpu,cpu: the dry run) keeps both runs
+        runs[d if d not in runs else f"{d}#{sum(1 for k in runs if k.split('#')[0] == d) + 1}"] = \
+            run_bench(device=d, **kw)
+    shas = {d: {m: r["reference"][m]["labels_sha1"] for m in ("cached", "uncached")} for d, r in runs.items()}
+    every = {sha for per in shas.values() for sha in per.values()}
+    return {"devices": list(runs), "runs": runs, "labels_sha1": shas,
+            "same_labels_everywhere": len(every) == 1,
+            "same_labels_across_devices": {m: len({per[m] for per in shas.values()}) == 1
+                                           for m in ("cached", "uncached")}}
+
+
+def format_devices_report(r: dict[str, Any]) -> str:
+    parts = [format_report(x) for x in r["runs"].values()]
+    agree = r["same_labels_across_devices"]
+    parts.append(f"same labels on {' and '.join(r['devices'])}: cached {agree['cached']}, uncached {agree['uncached']}; "
+                 f"in every device and mode: {r['same_labels_everywhere']}")
+    return "\n\n".join(parts)
+
+
+def _size(s: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in s.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {s!r}") from None
+    if w < 32 or h < 32:
+        raise argparse.ArgumentTypeError(f"at least 32x32, got {s!r}")
+    return w, h
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="engine latency benchmark (prints a table, writes JSON)")
     p.add_argument("--weights", default=None)
@@ -232,7 +299,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--repeats", type=_at_least_one, default=5)
     p.add_argument("--no-sweep", action="store_true", help="only the reference case")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    p.add_argument("--device", default="cpu", help="cpu, cuda:0, auto")
+    p.add_argument("--device", default="cpu",
+                   help="cpu, cuda:0, auto, or a comma list (cuda:0,cpu: each in turn, labels compared)")
+    p.add_argument("--size", type=_size, default=(640, 480), help="reference frame WIDTHxHEIGHT (default 640x480)")
     p.add_argument("--threshold", type=float, default=None, help="SO-Net threshold (default: the model's)")
     p.add_argument("--json", type=Path, default=Path("bench_engine.json"))
     p.set_defaults(func=_run)
@@ -249,9 +318,15 @@ def _at_least_one(s: str) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    r = run_bench(args.weights, args.objects, args.repeats, not args.no_sweep, args.threads, args.device,
-                  args.threshold)
-    print(format_report(r))
+    devices = [d.strip() for d in args.device.split(",") if d.strip()]
+    kw = dict(weights=args.weights, objects=args.objects, repeats=args.repeats, sweep=not args.no_sweep,
+              threads=args.threads, threshold=args.threshold, size=args.size)
+    if len(devices) > 1:
+        r = run_devices(devices, **kw)
+        print(format_devices_report(r))
+    else:
+        r = run_bench(device=devices[0] if devices else "cpu", **kw)
+        print(format_report(r))
     args.json.write_text(json.dumps(r, indent=1) + "\n")
     print(f"wrote {args.json}")
     return 0

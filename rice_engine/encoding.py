@@ -24,13 +24,13 @@ import torch
 from .graph import Mask, SegGraph, crop_image, crop_mask
 from .nets.backbone import pick_level
 from .nets.model import RiceNets
-from .nets.roi import roi_crop_multilevel
+from .nets.roi import roi_crop_multilevel, to_device
 
 
 @dataclass
 class Entry:
-    delete: torch.Tensor  # [Dd] DeleteNet embedding
-    sgs: torch.Tensor  # [d] SGS-Net embedding
+    delete: torch.Tensor  # [Dd] DeleteNet embedding, on the encoder's device
+    sgs: torch.Tensor  # [d] SGS-Net embedding, on the encoder's device
     split: Optional[np.ndarray] = None  # float32 [s, s] boundary probability × mask crop
     box: Optional[tuple[float, float, float, float]] = None  # crop box (x0, y0, x1, y1)
     pooled: Optional[tuple[torch.Tensor, ...]] = None  # the streams' pooled features (keep_pooled: training)
@@ -97,11 +97,13 @@ def crop_tensors(features: list[torch.Tensor], xyz: np.ndarray, items: Sequence[
     differentiable w.r.t. ``features``), XYZ crops [N,3,s,s] and mask crops [N,1,s,s];
     zero-padded to ``pad_to`` rows if given."""
     dev = features[0].device
-    boxes = torch.tensor([it.box for it in items], dtype=torch.float32, device=dev)
-    levels = torch.tensor([it.level for it in items], dtype=torch.int64, device=dev)
+    # built on the host, sent without a host synchronisation (the levels stay on the host: the
+    # crop groups boxes by level there); on the CPU these are the same tensors as before
+    boxes = to_device(torch.tensor([it.box for it in items], dtype=torch.float32), dev)
+    levels = torch.tensor([it.level for it in items], dtype=torch.int64)
     feat = roi_crop_multilevel(features, boxes, levels, hw, size, offsets=offsets)
-    xyz_t = torch.from_numpy(np.stack([xyz_crop(xyz, it.box, it.mask, size) for it in items])).to(dev)
-    msk = torch.from_numpy(np.stack([it.mask for it in items]))[:, None].to(dev)
+    xyz_t = to_device(torch.from_numpy(np.stack([xyz_crop(xyz, it.box, it.mask, size) for it in items])), dev)
+    msk = to_device(torch.from_numpy(np.stack([it.mask for it in items]))[:, None], dev)
     pad = (pad_to or 0) - len(items)
     if pad > 0:
         feat = torch.cat([feat, feat.new_zeros((pad,) + feat.shape[1:])])
@@ -114,8 +116,11 @@ def crop_tensors(features: list[torch.Tensor], xyz: np.ndarray, items: Sequence[
 
 class FrameEncoder:
     def __init__(self, nets: RiceNets, rgb: np.ndarray, xyz: np.ndarray, *, device: torch.device,
-                 cache: bool = True, chunk: int = 16, keep_pooled: bool = False):
+                 cache: bool = True, chunk: int = 16, keep_pooled: bool = False, sync_timers: bool = False):
         self.nets = nets
+        # sync_timers: wait for the device at the end of each timed network call, so that its GPU
+        # time is charged to it (benchmarks); the backbone's timer always waits (once per frame)
+        self.sync_timers = sync_timers
         self.keep_pooled = keep_pooled  # SGS-Net training reads the frozen streams' features from here
         self.cfg = nets.cfg
         self.device = device
@@ -137,6 +142,7 @@ class FrameEncoder:
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).to(device=device, dtype=torch.float32)
             self.features = nets.frame_features(x[None])
+        self._sync(always=True)  # else the backbone's GPU time would show up under the encoder
         self.backbone_time = time.perf_counter() - t
         self.offsets = nets.backbone.level_offsets(self.hw)
 
@@ -182,13 +188,16 @@ class FrameEncoder:
                                               self.offsets, pad_to=self.chunk)
                 need_split = any(it.need_split for it in part)
                 res = self.nets.encode(feat, xyz, msk, need_split=need_split, keep_pooled=self.keep_pooled)
+                # the SplitNet maps go to the host (split sampling is numpy); the embeddings stay on
+                # the device for DeleteNet and SGS-Net (on the CPU that is where they are anyway)
                 prob = torch.sigmoid(res["split"][:, 0]).cpu().numpy() if need_split else None
-                dele = res["delete"].cpu()
-                sgs = res["sgs"].cpu()
+                dele = res["delete"]
+                sgs = res["sgs"]
                 for i, it in enumerate(part):
                     split = (prob[i] * it.mask).astype(np.float32) if (prob is not None and it.need_split) else None
                     pooled = tuple(f[i] for f in res["pooled"]) if self.keep_pooled else None
                     out.append(Entry(dele[i], sgs[i], split, it.box, pooled))
+            self._sync()
         self.net_time += time.perf_counter() - t
         self.crops_encoded += len(items)
         return out
@@ -258,6 +267,12 @@ class FrameEncoder:
                                  lambda a=g.masks[i], b=g.masks[j], ns=ns: self.pair_item(a, b, ns)))
         items.append(Request(self.bg_key(g), False, lambda: self.bg_item(g)))
         return items
+
+    def _sync(self, always: bool = False) -> None:
+        """Wait for the device's queued work (CUDA only) when timers must be honest."""
+        dev = torch.device(self.device)
+        if dev.type == "cuda" and (always or self.sync_timers):
+            torch.cuda.synchronize(dev)
 
     def add_time(self, name: str, seconds: float) -> None:
         self.timers[name] = self.timers.get(name, 0.0) + seconds

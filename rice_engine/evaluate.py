@@ -248,7 +248,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", type=Path, default=None, metavar="OUT.json", help="also write per-frame and mean metrics")
     g = p.add_argument_group("experiments (instead of PRED_DIR GT_DIR): the paper's experiments on a labelled dataset")
     g.add_argument("--experiment", default=None, metavar="NAMES",
-                   help="comma-separated subset of sota,ablation,ranking,ops,figures,prefers-truth,cut-depth,uncertainty, or 'all'")
+                   help="comma-separated subset of sota,ablation,ranking,ops,figures,prefers-truth,cut-depth,uncertainty,"
+                        "generalisation, or 'all'")
     g.add_argument("--data", default=None, help="labelled frames (our format, ycbv, ocid, osd)")
     g.add_argument("--format", default="auto", help="dataset format of --data (default: auto)")
     g.add_argument("--methods", default="uoisnet3d,ucn,maskrcnn,pointgroup,classical",
@@ -276,6 +277,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--foreground-gate", type=float, default=RefineParams.foreground_gate,
                    help="with --foreground labels: initial masks with less than this share in the foreground are "
                         f"dropped as background (default {RefineParams.foreground_gate}; 0 = off)")
+    g.add_argument("--holdout", default="", metavar="DIR[,DIR...]",
+                   help="generalisation: held-out synthetic splits run with the same presets and reported beside")
+    g.add_argument("--holdout-limit", type=int, default=None, metavar="N",
+                   help="generalisation: use at most N frames of each --holdout split (spread over it)")
+    g.add_argument("--presets", default=None, metavar="NAMES",
+                   help="generalisation: the candidate operating points (default: all of "
+                        "rice_engine.experiments.generalisation.PRESETS)")
+    g.add_argument("--cache", type=Path, default=None, metavar="FILE.jsonl",
+                   help="generalisation: keep every refinement's result here and reuse it (resumable)")
+    g.add_argument("--report-only", action="store_true",
+                   help="generalisation: refine nothing; report what --cache holds (the frames every preset has)")
     g.add_argument("--split-pool", type=int, default=1,
                    help="alternative cuts kept per mask (default 1: SplitNet's best cut only)")
     p.set_defaults(func=_run)
@@ -293,7 +305,8 @@ def _run_experiments(args: argparse.Namespace) -> int:
     out = run_experiments(names, args.data, args.format, weights=args.weights,
                           methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                           seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=args.figures_dir,
-                          foreground=args.foreground,
+                          foreground=args.foreground, holdouts=[h for h in args.holdout.split(",") if h.strip()],
+                          cache=args.cache, holdout_limit=args.holdout_limit, report_only=args.report_only, presets=[p.strip() for p in args.presets.split(",")] if args.presets else None,
                           params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
                                               merge_margin=args.merge_margin, delete_margin=args.delete_margin,
                                               min_cut_step=args.min_cut_step, split_pool=args.split_pool,

@@ -16,7 +16,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from .types import InputError, Intrinsics
+from .types import InputError, Intrinsics, depth_to_xyz  # depth_to_xyz lives with Intrinsics (types.py)
 
 __all__ = [
     "Plane",
@@ -26,36 +26,6 @@ __all__ = [
     "foreground_mask",
     "intrinsics_from_xyz",
 ]
-
-
-# --------------------------------------------------------------------------- back-projection
-def depth_to_xyz(depth: np.ndarray, intrinsics: Intrinsics, min_depth: float = 0.05,
-                 max_depth: float = 20.0) -> np.ndarray:
-    """float32 H×W depth (metres) → float32 H×W×3 organized point cloud.
-
-    X = (u − cx)·Z/fx, Y = (v − cy)·Z/fy, Z = depth, with u the column and v the
-    row of the pixel. Invalid depth (0, negative, NaN, ±inf, or outside
-    [min_depth, max_depth]) gives the point (0, 0, 0).
-    """
-    d = np.asarray(depth)
-    if d.ndim == 3 and d.shape[2] == 1:
-        d = d[..., 0]
-    if d.ndim != 2:
-        raise InputError("depth", f"expected an H×W depth image, got shape {d.shape}")
-    if not (np.issubdtype(d.dtype, np.floating) or np.issubdtype(d.dtype, np.integer)):
-        raise InputError("depth", f"expected float metres, got dtype {d.dtype}")
-    z = d.astype(np.float32, copy=False)
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(z) & (z >= min_depth) & (z <= max_depth)
-    z = np.where(ok, z, np.float32(0.0))
-    h, w = z.shape
-    u = (np.arange(w, dtype=np.float32) - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx)
-    v = (np.arange(h, dtype=np.float32) - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy)
-    xyz = np.empty((h, w, 3), dtype=np.float32)
-    xyz[..., 0] = z * u[None, :]
-    xyz[..., 1] = z * v[:, None]
-    xyz[..., 2] = z
-    return xyz
 
 
 def valid_mask(xyz: np.ndarray) -> np.ndarray:

@@ -12,14 +12,128 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Iterable, Optional
+from typing import Iterable, Optional, Sequence, Union
 
 import cv2
 import numpy as np
-
-from .ops.merge import neighbour_pairs, touching_pairs
+from scipy import ndimage
 
 Box = tuple[int, int, int, int]  # y0, x0, y1, x1 (exclusive)
+Objects = Union[np.ndarray, Sequence[np.ndarray]]
+
+
+# ---------------------------------------------------------------- adjacency
+# Set distance is Chebyshev (max(|Δrow|, |Δcol|)), as the reference's max-pool dilation: masks are
+# "within d px" when a (2d+1)² square dilation of one meets the other. ``touching_pairs`` (d = 1, merge
+# candidates) compares a label image with its shifted copies; ``neighbour_pairs`` (d = 10, graph edges)
+# dilates each object inside its own bounding box. (Both were in ops/merge.py, which re-exports them.)
+
+
+def _pairs_from_codes(codes: np.ndarray, base: int) -> list[tuple[int, int]]:
+    u = np.unique(codes)
+    return [(int(c // base), int(c % base)) for c in u]
+
+
+def _label_image_pairs_shift(labels: np.ndarray, distance: int) -> list[tuple[int, int]]:
+    """Pairs (a < b) of label ids within ``distance`` px, by comparing shifted copies."""
+    lab = labels.astype(np.int64, copy=False)
+    H, W = lab.shape
+    base = int(lab.max()) + 1
+    codes = []
+    offsets = [(0, dx) for dx in range(1, distance + 1)]
+    offsets += [(dy, dx) for dy in range(1, distance + 1) for dx in range(-distance, distance + 1)]
+    for dy, dx in offsets:
+        if dy >= H or abs(dx) >= W:
+            continue
+        a = lab[0:H - dy, max(0, -dx):W - max(0, dx)]
+        b = lab[dy:H, max(0, dx):W - max(0, -dx)]
+        sel = (a != b) & (a > 0) & (b > 0)
+        if sel.any():
+            x, y = a[sel], b[sel]
+            codes.append(np.unique(np.minimum(x, y) * base + np.maximum(x, y)))
+    if not codes:
+        return []
+    return _pairs_from_codes(np.concatenate(codes), base)
+
+
+def _label_image_pairs_boxes(labels: np.ndarray, distance: int) -> list[tuple[int, int]]:
+    """Pairs (a < b) of label ids within ``distance`` px: each object dilated inside its grown box."""
+    H, W = labels.shape
+    kernel = np.ones((2 * distance + 1, 2 * distance + 1), np.uint8)
+    base = int(labels.max()) + 1
+    codes = []
+    for idx, sl in enumerate(ndimage.find_objects(labels), start=1):
+        if sl is None:
+            continue
+        r0, r1 = max(sl[0].start - distance, 0), min(sl[0].stop + distance, H)
+        c0, c1 = max(sl[1].start - distance, 0), min(sl[1].stop + distance, W)
+        crop = labels[r0:r1, c0:c1]
+        dil = cv2.dilate((crop == idx).view(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        present = np.zeros(base, dtype=bool)
+        present[crop[dil.view(bool)]] = True  # O(n) presence flags instead of sorting
+        found = np.flatnonzero(present[idx + 1:]).astype(np.int64) + idx + 1
+        if found.size:
+            codes.append(idx * base + found)
+    if not codes:
+        return []
+    return _pairs_from_codes(np.concatenate(codes), base)
+
+
+def _mask_list_pairs(masks: Sequence[np.ndarray], distance: int) -> list[tuple[int, int]]:
+    """Pairs (a < b) of list indices within ``distance`` px (masks may overlap)."""
+    masks = [np.asarray(m, dtype=bool) for m in masks]
+    if not masks:
+        return []
+    H, W = masks[0].shape
+    boxes = np.full((len(masks), 4), -1, dtype=np.int64)  # r0, r1, c0, c1 (exclusive)
+    for i, m in enumerate(masks):
+        if m.shape != (H, W):
+            raise ValueError(f"mask {i} has shape {m.shape}, expected {(H, W)}")
+        rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+        if rows.size:
+            boxes[i] = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    valid = boxes[:, 0] >= 0
+    kernel = np.ones((2 * distance + 1, 2 * distance + 1), np.uint8)
+    pairs = []
+    for a in np.flatnonzero(valid):
+        r0, r1 = max(boxes[a, 0] - distance, 0), min(boxes[a, 1] + distance, H)
+        c0, c1 = max(boxes[a, 2] - distance, 0), min(boxes[a, 3] + distance, W)
+        cand = np.flatnonzero(valid & (np.arange(len(masks)) > a) & (boxes[:, 0] < r1) & (boxes[:, 1] > r0)
+                              & (boxes[:, 2] < c1) & (boxes[:, 3] > c0))
+        if cand.size == 0:
+            continue
+        dil = cv2.dilate(np.ascontiguousarray(masks[a][r0:r1, c0:c1]).view(np.uint8), kernel,
+                         borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
+        for b in cand:
+            if (dil & masks[b][r0:r1, c0:c1]).any():
+                pairs.append((int(a), int(b)))
+    return pairs
+
+
+def _check_labels(labels: np.ndarray) -> np.ndarray:
+    if labels.ndim != 2 or not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"expected an integer label image [H, W], got {labels.dtype} {labels.shape}")
+    if labels.size and labels.min() < 0:
+        raise ValueError("label ids must be non-negative")
+    return labels
+
+
+def touching_pairs(labels: Objects, distance: int = 1) -> list[tuple[int, int]]:
+    """Sorted pairs (a, b), a < b, of objects within ``distance`` px (Chebyshev; 1 = touching, diagonals count).
+
+    ``labels``: an integer label image [H, W] (0 = background; pairs are label ids) or a list of
+    bool[H, W] masks (pairs are list indices; overlapping masks count as touching).
+    """
+    if isinstance(labels, np.ndarray) and labels.ndim == 2:
+        return _label_image_pairs_shift(_check_labels(labels), int(distance))
+    return _mask_list_pairs(labels, int(distance))
+
+
+def neighbour_pairs(labels: Objects, distance: int = 10) -> list[tuple[int, int]]:
+    """Like ``touching_pairs`` for larger distances (graph edges, ≤ 10 px), one box-cropped dilation per object."""
+    if isinstance(labels, np.ndarray) and labels.ndim == 2:
+        return _label_image_pairs_boxes(_check_labels(labels), int(distance))
+    return _mask_list_pairs(labels, int(distance))
 
 
 def _key(box: Box, bits: np.ndarray) -> bytes:
@@ -141,8 +255,6 @@ class SegGraph:
     @classmethod
     def from_labels(cls, labels: np.ndarray, min_size: int = 1, edge_distance: int = 10) -> "SegGraph":
         """One node per label id > 0 with at least ``min_size`` pixels (ids in increasing order)."""
-        from scipy import ndimage
-
         labels = np.asarray(labels)
         ids = np.unique(labels)
         ids = ids[ids != 0]

@@ -1,4 +1,4 @@
-"""A classical initial instance segmenter: table-plane foreground + discontinuity-aware components.
+"""A classical initial instance segmenter: table-plane (or wall) foreground + discontinuity-aware components.
 
 RICE refines an initial segmentation; this module makes one from an RGB-D
 frame alone (no learned model), so real frames can be refined end to end.
@@ -16,6 +16,23 @@ Algorithm (``segment``), all vectorised (numpy, OpenCV, scipy.ndimage):
    ``max_height`` above it (higher than any object, so not an object's top) and
    holds at least ``TABLE_MIN_FRACTION`` = 10 % of the valid points, that plane is
    the table.
+1b. **Walls** (no caller's foreground). Up to ``WALL_MAX_PLANES`` = 6 more planes are
+   fitted one after another (RANSAC on a 2×-subsampled cloud) to the valid points off
+   the table and off the planes already found; an inlier (within ``WALL_INLIER`` =
+   1.2 cm) must also face the plane's way (normals within 30°), so that a plane
+   slicing through objects does not collect the strips it cuts out of them. A plane
+   whose inlier pieces (joined across depth holes) hold ``WALL_MIN_FRACTION`` = 1 %
+   of the valid points *bounds* the scene when at most ``WALL_BEHIND`` = 20 % of the
+   valid points lie more than 3 cm behind it and its largest piece is ≥ 20 cm long
+   (a shelf bin's floor, back and side walls, a tote's walls, the floor under a
+   table): everything on or behind it goes. Pieces longer than ``WALL_LENGTH`` = 35 cm
+   of the other planes are no object's face either (a board seen edge-on, a ceiling,
+   a shelf's front frame). A **shelf frame** is one without a table to stand on: no
+   plane was found, fewer than 2 % of the points stand on it, or a bounding wall
+   stands upright on it (perpendicular within 12°). There the objects are what the
+   walls (the table plane among them) leave, and step 7 keeps only its strip and
+   border rules (all four borders). Elsewhere only bounding walls parallel or
+   perpendicular to the table are removed, and the rest is as before.
 2. **Holes.** Every invalid-depth pixel gets the depth and 3-D point of its
    nearest valid pixel (``distance_transform_edt(..., return_indices=True)``).
    Invalid pixels join the region to segment when they form a hole enclosed by
@@ -69,10 +86,14 @@ Algorithm (``segment``), all vectorised (numpy, OpenCV, scipy.ndimage):
    1–2 cm); slabs, lower than ``SLAB_HEIGHT`` = 5 cm and longer than
    ``SLAB_LENGTH`` = 30 cm over the table (the length of a uniform strip with the
    spread of the segment's footprint along its main axis) — keyboards, mats,
-   trays; tabletop objects that low are smaller; and, with ``border_cut``,
+   trays; tabletop objects that low are smaller; strips, narrower than
+   ``STRIP_WIDTH`` = 3.5 cm and longer than ``STRIP_LENGTH`` = 20 cm (robust 5–95 %
+   extents along the principal axes of the segment's points: a board's edge, a
+   cable, a tote's rim); and, with ``border_cut``,
    segments cut by the top or a side border of the image: in a view of a table
    what leaves the image there is the surroundings (monitor, keyboard, cables,
-   the table's far edge). The bottom border, next to the camera, is exempt.
+   the table's far edge). The bottom border, next to the camera, is exempt (not
+   in a shelf frame, whose camera looks into the bin from in front).
 
 Ids are contiguous, 1..N (``relabel_sequential``); 0 is background.
 The pixel parameters (``smooth_px``, ``crease_offset``, ``min_size``) suit
@@ -85,6 +106,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -92,7 +114,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from . import io
+from . import image_io as io
 from .geometry import Plane, fit_table_plane, foreground_mask, valid_mask
 from .viz import overlay  # noqa: F401  (re-exported: rice segment --viz)
 from .types import Frame, InputError, relabel_sequential
@@ -106,6 +128,21 @@ COLOUR_DELTA_E = 20.0  # CIELAB ΔE*76 between two samples that is a colour chan
 PEAK_QUANTILE = 0.95  # a segment's height above the table is this quantile of its points' (step 7)
 SLAB_HEIGHT = 0.05  # m: a segment lower than this ...
 SLAB_LENGTH = 0.30  # m: ... and longer than this over the table is a slab (keyboard, mat, tray), not an object
+SUPPORT_MIN_FOREGROUND = 0.02  # a support plane has at least this share of the valid points standing on it (step 1b)
+WALL_STEP = 2  # planes are searched on every WALL_STEP-th row and column
+WALL_MAX_PLANES = 6  # at most this many planes besides the support are tried as walls (step 1b) ...
+WALL_SAMPLE = 4000  # ... each fitted to this many random points left by the others ...
+WALL_RANSAC = 100  # ... with this many RANSAC hypotheses
+WALL_MIN_FRACTION = 0.01  # a wall holds at least this share of the valid points
+WALL_INLIER = 0.012  # m: a point this close to a wall's plane is on it ...
+WALL_NORMAL_DEG = 30.0  # ... when its surface faces the plane's way within this angle (or has no normal)
+WALL_BEHIND = 0.2  # a plane with at most this share of the valid points behind it bounds the scene ...
+WALL_MARGIN = 0.03  # m: ... "behind" meaning farther than this on its far side
+WALL_LENGTH = 0.35  # m: a plane piece this long is no object's face (boxes are ≤ 30 cm), whatever lies behind it
+WALL_SHORT = 0.2  # m: a bounding wall's largest piece is at least this long
+WALL_ALIGN_DEG = 12.0  # a bounding wall is parallel or perpendicular to the support within this angle
+STRIP_WIDTH = 0.035  # m: a segment narrower than this ...
+STRIP_LENGTH = 0.20  # m: ... and longer than this is a board's edge, a cable or a wall's rim, not an object
 
 
 # --------------------------------------------------------------------------- region and holes
@@ -148,6 +185,155 @@ def _table_plane(xyz: np.ndarray, valid: np.ndarray, max_height: float, seed: in
     if float(np.dot(upper.normal, plane.normal)) < np.cos(np.deg2rad(TABLE_PARALLEL_DEG)):
         return plane
     return upper
+
+
+@dataclass
+class _Wall:
+    """A dominant plane of the scene (step 1b): ``on`` its large inlier pieces, ``long`` those of them
+    longer than ``WALL_LENGTH`` (bool H×W); ``behind`` the share of the valid points more than ``WALL_MARGIN``
+    behind it; ``length`` its largest piece's length (m); ``cos`` |cos| of its angle to the support."""
+
+    plane: Plane
+    on: np.ndarray
+    long: np.ndarray
+    behind: float
+    length: float
+    cos: float
+
+    @property
+    def bounding(self) -> bool:
+        return self.behind <= WALL_BEHIND and self.length >= WALL_SHORT
+
+    @property
+    def aligned(self) -> bool:  # parallel or perpendicular to the support
+        return self.cos > np.cos(np.deg2rad(WALL_ALIGN_DEG)) or self.cos < np.sin(np.deg2rad(WALL_ALIGN_DEG))
+
+    @property
+    def upright(self) -> bool:  # perpendicular to the support: a bin's back or side wall
+        return self.cos < np.sin(np.deg2rad(WALL_ALIGN_DEG))
+
+
+def _piece_length(pts: np.ndarray) -> float:
+    """Length √(12 λ_max) (m) of a uniform strip with the spread of the N×3 points along their main axis."""
+    q = pts.astype(np.float64) - pts.mean(axis=0, dtype=np.float64)
+    return float(np.sqrt(12.0 * max(np.linalg.eigvalsh(q.T @ q / max(len(q), 1))[-1], 0.0)))
+
+
+def _wall(xyz: np.ndarray, valid: np.ndarray, rest: np.ndarray, plane: Plane, support: Optional[Plane],
+          n_valid: int, normals: tuple[list, np.ndarray]) -> tuple[Optional[_Wall], np.ndarray]:
+    """(the plane as a wall candidate, or None when its pieces are small; its inliers among ``rest``).
+
+    ``normals``: the cloud's unit normals (three float32 h×w planes) and where they are defined (bool h×w);
+    an inlier's surface faces the way the plane does (within ``WALL_NORMAL_DEG``) where its normal is defined,
+    so that a plane slicing through objects does not make pieces of the strips it cuts out of them."""
+    d = np.nan_to_num(plane.signed_distance(xyz), nan=np.inf)
+    nrm, ok = normals
+    n_pl = np.asarray(plane.normal, np.float32)
+    facing = np.abs(nrm[0] * n_pl[0] + nrm[1] * n_pl[1] + nrm[2] * n_pl[2]) > np.float32(np.cos(np.deg2rad(WALL_NORMAL_DEG)))
+    inl = rest & (np.abs(d) < WALL_INLIER) & (facing | ~ok)
+    # pieces: connected across the holes of sparse depth (a closing that only adds invalid pixels)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    joined = (cv2.morphologyEx(inl.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0) & (inl | ~valid)
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(joined.astype(np.uint8), connectivity=8)
+    comp = np.where(inl, comp, 0)
+    stats[:, cv2.CC_STAT_AREA] = np.bincount(comp.ravel(), minlength=n)
+    area = stats[:, cv2.CC_STAT_AREA].copy()
+    area[0] = 0
+    if n <= 1 or area.max() < WALL_MIN_FRACTION * n_valid:
+        return None, inl
+    big = np.flatnonzero((area >= 200 // WALL_STEP ** 2) & (area >= 0.1 * area.max()))
+    on = np.isin(comp, big)
+    long = np.zeros_like(on)
+    length = 0.0
+    for c in big:
+        m = comp == c
+        ln = _piece_length(xyz[m])
+        length = ln if c == int(np.argmax(area)) else length
+        if ln >= WALL_LENGTH:
+            long |= m
+    behind = float((valid & (d < -WALL_MARGIN)).sum()) / n_valid
+    cos = abs(float(np.dot(plane.normal, support.normal))) if support is not None else 1.0
+    return _Wall(plane, on, long, behind, length, cos), inl
+
+
+def _walls(xyz: np.ndarray, valid: np.ndarray, support: Optional[Plane], seed: int,
+           normals: tuple[list, np.ndarray]) -> list[_Wall]:
+    """The scene's dominant planes besides ``support`` (step 1b), fitted one after another by RANSAC
+    (``_ransac_plane``) to the valid points off the support and off the planes already found; those
+    whose inlier pieces (≥ 200 px) hold less than ``WALL_MIN_FRACTION`` of the valid points are skipped."""
+    n_valid = int(valid.sum())
+    out: list[_Wall] = []
+    if n_valid < 500:
+        return out
+    rest = valid.copy()
+    if support is not None:
+        with np.errstate(invalid="ignore"):
+            rest &= ~(np.abs(support.signed_distance(xyz)) < WALL_INLIER)
+    flat = xyz.reshape(-1, 3)
+    rng = np.random.default_rng(seed + 1)
+    for _ in range(WALL_MAX_PLANES):
+        idx = np.flatnonzero(rest)
+        if len(idx) < max(WALL_MIN_FRACTION * n_valid, 50):
+            break
+        plane = _ransac_plane(flat[idx[rng.integers(0, len(idx), WALL_SAMPLE)]], rng)
+        if plane is None:
+            break
+        wall, inl = _wall(xyz, valid, rest, plane, support, n_valid, normals)
+        rest &= ~inl
+        if wall is not None:
+            out.append(wall)
+    return out
+
+
+def _ransac_plane(pts: np.ndarray, rng: np.random.Generator) -> Optional[Plane]:
+    """The plane with the most of the N×3 float32 points ``pts`` within ``WALL_INLIER`` (RANSAC, ``WALL_RANSAC``
+    hypotheses from random triples, refined twice by total least squares), normal towards the camera."""
+    tri = rng.integers(0, len(pts), size=(WALL_RANSAC, 3))
+    p0 = pts[tri[:, 0]].astype(np.float64)
+    n = np.cross(pts[tri[:, 1]] - p0, pts[tri[:, 2]] - p0)
+    norm = np.linalg.norm(n, axis=1)
+    good = norm > 1e-9
+    if not good.any():
+        return None
+    n = n[good] / norm[good, None]
+    off = -np.einsum("ij,ij->i", n, p0[good])
+    x, y, z = (np.ascontiguousarray(pts[:, i]) for i in range(3))  # elementwise, not BLAS: cheap and thread-free
+    n32, off32 = n.astype(np.float32), off.astype(np.float32)
+    d = n32[:, :1] * x + n32[:, 1:2] * y + n32[:, 2:] * z + off32[:, None]
+    cnt = (np.abs(d) < WALL_INLIER).sum(axis=1)
+    nb, ob = n[int(np.argmax(cnt))], float(off[int(np.argmax(cnt))])
+    inl = np.zeros(len(pts), bool)
+    for _ in range(2):
+        inl = np.abs(np.float32(nb[0]) * x + np.float32(nb[1]) * y + np.float32(nb[2]) * z + np.float32(ob)) < WALL_INLIER
+        if inl.sum() < 3:
+            return None
+        c = pts[inl].mean(axis=0, dtype=np.float64)
+        q = pts[inl].astype(np.float64) - c
+        nb = np.linalg.svd(q.T @ q)[2][-1]
+        ob = float(-nb @ c)
+    if ob < 0:
+        nb, ob = -nb, -ob
+    return Plane(normal=nb, offset=ob, inlier_fraction=float(inl.mean()))
+
+
+def _wall_mask(xyz: np.ndarray, valid: np.ndarray, walls: list[_Wall], table: bool) -> np.ndarray:
+    """bool H×W: on or behind the bounding walls (on a ``table``, only those parallel or perpendicular to it),
+    and, without a table, on the long pieces of the other walls. The walls' masks may be subsampled
+    (``WALL_STEP``); a long piece is taken at full resolution as its plane's inliers next to the subsampled piece."""
+    h, w = valid.shape
+    out = np.zeros((h, w), dtype=bool)
+    for wall in walls:
+        bounding = wall.bounding and (wall.aligned or not table)
+        if not bounding and (table or not wall.long.any()):
+            continue
+        d = np.nan_to_num(wall.plane.signed_distance(xyz), nan=np.inf)
+        if bounding:
+            out |= valid & (d < WALL_INLIER)
+            continue
+        near = cv2.resize(wall.long.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+        near = cv2.dilate(near, np.ones((2 * WALL_STEP + 1,) * 2, np.uint8)) > 0
+        out |= near & valid & (np.abs(d) < WALL_INLIER)
+    return out
 
 
 def _inner_holes(core: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -293,12 +479,31 @@ def _label_length(lab: np.ndarray, uv: np.ndarray, n: int) -> np.ndarray:
     return np.sqrt(12.0 * lmax)
 
 
-def _drop_non_objects(labels: np.ndarray, xyz: np.ndarray, valid: np.ndarray, plane: Plane,
-                      image_edges: tuple[bool, bool, bool], min_peak: float, border_cut: bool) -> np.ndarray:
+def _label_extents(lab: np.ndarray, pts: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(width, length) float64 n per label of its 3-D points ``pts`` (N×3): the 5–95 % ranges of the points
+    along their second and first principal axes, ÷ 0.9 (robust to flying pixels at depth edges)."""
+    width, length = np.zeros(n), np.zeros(n)
+    order = np.argsort(lab, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(n + 1))
+    for k in range(1, n):
+        p = pts[order[bounds[k]:bounds[k + 1]]]
+        if len(p) < 3:
+            continue
+        q = p - p.mean(axis=0)
+        _, vec = np.linalg.eigh(q.T @ q)
+        proj = q @ vec[:, 1:]  # second and first principal axes
+        lo, hi = np.percentile(proj, [5, 95], axis=0)
+        width[k], length[k] = (hi - lo) / 0.9
+    return width, length
+
+
+def _drop_non_objects(labels: np.ndarray, xyz: np.ndarray, valid: np.ndarray, plane: Optional[Plane],
+                      image_edges: tuple[bool, ...], min_peak: float, border_cut: bool) -> np.ndarray:
     """int32 h×w ``labels`` with the segments that step 7 rejects set to 0.
 
     ``xyz`` (float32 h×w×3), ``valid`` (bool h×w): the window's cloud; ``image_edges``: whether
-    the window's top, left and right edges are the image's.
+    the window's top, left, right (and, if given, bottom) edges are the image's; ``plane`` None
+    (a shelf frame): no height rules, only strips and borders.
     """
     n = int(labels.max()) + 1
     if n <= 1:
@@ -306,16 +511,20 @@ def _drop_non_objects(labels: np.ndarray, xyz: np.ndarray, valid: np.ndarray, pl
     m = (labels > 0) & valid
     lab = labels[m].astype(np.int64)
     pts = xyz[m].astype(np.float64)
-    normal = np.asarray(plane.normal, np.float64)
-    peak = _label_quantile(lab, pts @ normal + plane.offset, n, PEAK_QUANTILE)
-    with np.errstate(invalid="ignore"):
-        bad = ~(peak >= min_peak)  # too low (or no valid point)
-        low = peak < SLAB_HEIGHT
-    if low.any():
-        length = _label_length(lab, pts @ _plane_axes(normal), n)
-        bad |= low & (length > SLAB_LENGTH)
+    bad = np.bincount(lab, minlength=n) == 0  # no valid point
+    if plane is not None:
+        normal = np.asarray(plane.normal, np.float64)
+        peak = _label_quantile(lab, pts @ normal + plane.offset, n, PEAK_QUANTILE)
+        with np.errstate(invalid="ignore"):
+            bad |= ~(peak >= min_peak)  # too low
+            low = peak < SLAB_HEIGHT
+        if low.any():
+            length = _label_length(lab, pts @ _plane_axes(normal), n)
+            bad |= low & (length > SLAB_LENGTH)
+    width, length = _label_extents(lab, pts, n)
+    bad |= (width < STRIP_WIDTH) & (length > STRIP_LENGTH)
     if border_cut:
-        for edge, line in zip(image_edges, (labels[0], labels[:, 0], labels[:, -1])):
+        for edge, line in zip(image_edges, (labels[0], labels[:, 0], labels[:, -1], labels[-1])):
             if edge:
                 bad[line] = True
     bad[0] = False
@@ -370,7 +579,8 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
     ``colour_angle_deg`` the smallest concave fold cut where the colour changes too (0: off);
     ``min_peak`` the height in metres an object must reach above the table;
     ``border_cut`` drops segments cut by the top or a side image border (step 7);
-    ``seed`` the plane fit's RANSAC seed.
+    ``seed`` the plane fits' RANSAC seed. Without ``foreground``, walls (a shelf bin's, a
+    tote's) are background and a frame without a table is segmented between them (step 1b).
     """
     if min_size < 1:
         raise InputError("min_size", f"must be at least 1, got {min_size}")
@@ -387,6 +597,22 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
     h, w = valid.shape
     out = np.zeros((h, w), dtype=np.uint16)
     fg, plane = _foreground(frame, xyz, valid, foreground, min_height, max_height, seed)
+    shelf = False
+    if foreground is None:  # step 1b: no object is on or behind a wall (a shelf bin's, a tote's)
+        xyz_s = np.ascontiguousarray(xyz[::WALL_STEP, ::WALL_STEP])  # planes are found on a subsampled cloud
+        valid_s = valid[::WALL_STEP, ::WALL_STEP]
+        _, nrm, ok = _normals(xyz_s, valid_s, 3)
+        walls = _walls(xyz_s, valid_s, plane, seed, (nrm, ok))
+        n_valid = int(valid_s.sum())
+        shelf = bool(walls) and (plane is None or fg[::WALL_STEP, ::WALL_STEP].sum() < SUPPORT_MIN_FOREGROUND * n_valid
+                                 or any(w.bounding and w.upright for w in walls))
+        if shelf:  # no table to stand on: the objects are what the walls (the support among them) leave
+            if plane is not None:
+                sup, _ = _wall(xyz_s, valid_s, valid_s, plane, None, n_valid, (nrm, ok))
+                walls = ([sup] if sup is not None else []) + walls
+            plane, fg = None, valid & ~_wall_mask(xyz, valid, walls, table=False)
+        else:
+            fg &= ~_wall_mask(xyz, valid, walls, table=True)
     core = fg & valid
     if not core.any():
         return out
@@ -413,6 +639,9 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
     labels = _components(region, boundary, int(min_size))
     if plane is not None:  # step 7; a caller's foreground is taken as it is
         labels = _drop_non_objects(labels, xyz_c, valid_c, plane, (r0 == 0, c0 == 0, c1 == w), min_peak, border_cut)
+    elif shelf:  # step 7 without a table: strips, and segments cut by any border of the image
+        labels = _drop_non_objects(labels, xyz_c, valid_c, None, (r0 == 0, c0 == 0, c1 == w, r1 == h), min_peak,
+                                   border_cut)
     out[win] = labels.astype(np.uint16)
     return relabel_sequential(out)
 

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from .types import add_param_flags, param_specs, params_from_flags
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("refine", help="refine the initial segmentation of one RGB-D frame",
@@ -23,18 +25,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="rice_out", help="output folder (default ./rice_out)")
     p.add_argument("--viz", action="store_true", help="also write overlay.png")
     p.add_argument("--gt", help="ground-truth labels: print the paper metrics before and after")
-    for name, default, help_ in (("iterations", 3, "K"), ("branch", 3, "B"), ("perturbations", 3, None),
-                                 ("max-nodes", 350, None), ("max-edges", 1750, None), ("seed", 0, None),
-                                 ("min-size", 250, "minimum mask area (px)")):
-        p.add_argument(f"--{name}", type=int, default=default, help=help_)
-    p.add_argument("--threshold", type=float, default=None, help="SO-Net score threshold (default: the model's calibrated value)")
-    p.add_argument("--deadline-ms", type=float, default=None)
-    p.add_argument("--no-cache", action="store_true", help="build and encode every graph from scratch (the reference work pattern; same result, slower)")
+    t = p.add_argument_group("refinement (RefineParams; unset: its default)")
+    add_param_flags(t, [s.name for s in param_specs()])  # every field, from its schema (--cache / --no-cache too)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import io
+    from . import image_io as io
     from .refiner import Refiner
     from .types import Frame, InputError, RefineParams
 
@@ -49,10 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
             initial = segment(frame)
         fg = io.read_labels(args.foreground) > 0 if args.foreground else None
-        params = RefineParams(iterations=args.iterations, branch=args.branch, perturbations=args.perturbations,
-                              threshold=args.threshold, max_nodes=args.max_nodes, max_edges=args.max_edges,
-                              deadline_ms=args.deadline_ms, seed=args.seed, cache=not args.no_cache,
-                              min_size=args.min_size)
+        params = RefineParams(**params_from_flags(args, [s.name for s in param_specs()]))
         refiner = Refiner.load(args.weights, device=args.device)
         res = refiner.refine(frame, initial, foreground=fg, params=params)
     except InputError as e:

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import logging
 import time
@@ -24,9 +25,9 @@ from .graph import SegGraph
 from .nets.config import NetConfig
 from .nets.model import RiceNets, load_checkpoint
 from .ops.graph_ops import DOUBT_KINDS, OpContext
-from .tree import build_tree
-from .types import (Frame, InputError, MissedRegion, ObjectInfo, RefineParams, RefineResult, ScoredObject, ScoreResult,
-                    validate_labels)
+from .tree import DEADLINE_SAFETY, build_tree, unscored_root
+from .types import (THRESHOLD_FALLBACK, Frame, InputError, MissedRegion, ObjectInfo, RefineParams, RefineResult,
+                    ScoredObject, ScoreResult, validate_labels)
 from .uncertainty import (contour_statistics, doubted_confidence, doubted_uncertainty, estimator_graphs,
                           object_confidence)
 
@@ -45,6 +46,43 @@ def resolve_device(device: str = "auto") -> torch.device:
     return dev
 
 
+def full_fp32_precision() -> None:
+    """Float32 matrix products and convolutions in full IEEE fp32 on every device: no TF32.
+
+    cuDNN convolutions default to TF32 on Ampere and newer GPUs (a 10-bit mantissa); the
+    shipped thresholds and margins were calibrated on CPU fp32 scores, and a tree decision
+    flips when a score moves across one, so the GPU must compute what the CPU computes.
+    """
+    cuda_mm = torch.backends.cuda.matmul
+    conv = getattr(torch.backends.cudnn, "conv", None)
+    if hasattr(cuda_mm, "fp32_precision") and conv is not None and hasattr(conv, "fp32_precision"):
+        cuda_mm.fp32_precision = "ieee"  # torch ≥ 2.9: the per-backend precision API
+        conv.fp32_precision = "ieee"
+    else:  # older torch: the legacy switches
+        cuda_mm.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
+    torch.set_float32_matmul_precision("highest")
+
+
+def warm_up_frame(h: int = 96, w: int = 128) -> tuple[Frame, np.ndarray]:
+    """A small tabletop for the warm-up: a tilted table, four boxes, two of them under one initial
+    mask (so the search has a split to try), ``(frame, initial uint16 H×W)``."""
+    from .types import Intrinsics
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:h, 0:w]
+    depth = (0.9 + 0.3 * (1.0 - yy / h)).astype(np.float32)
+    rgb = np.full((h, w, 3), 128, np.uint8)
+    initial = np.zeros((h, w), np.uint16)
+    for k, (y0, x0) in enumerate(((10, 8), (10, 44), (52, 20), (52, 70)), start=1):
+        box = (slice(y0, y0 + 30), slice(x0, x0 + 34))
+        depth[box] -= 0.08
+        rgb[box] = rng.integers(30, 230, 3)
+        initial[box] = (1, 1, 2, 3)[k - 1]  # boxes 1 and 2 under one mask
+    rgb = np.clip(rgb.astype(np.int16) + rng.integers(-6, 7, rgb.shape), 0, 255).astype(np.uint8)
+    return Frame(rgb, depth=depth, intrinsics=Intrinsics.from_fov(w, h, 45.0)), initial
+
+
 def gate_by_foreground(graph: SegGraph, foreground: np.ndarray, share: float) -> tuple[SegGraph, int]:
     """``graph`` without the masks that have less than ``share`` of their pixels in ``foreground``
     (bool H×W), and how many were dropped."""
@@ -59,15 +97,26 @@ def gate_by_foreground(graph: SegGraph, foreground: np.ndarray, share: float) ->
 
 class Refiner:
     def __init__(self, nets: RiceNets, device: torch.device, version: str, meta: Optional[dict] = None):
+        full_fp32_precision()
         self.nets = nets.to(device).eval()
+        # True: every stage timer waits for the device's queued kernels before it reads the clock
+        # (rice bench on a GPU); False: timers cost no synchronisation (a served request)
+        self.sync_timers = False
         self.nets.backbone.modality_tuning = False  # inference uses the pretrained backbone (paper)
         self._device = device
         self.version = version
         self.meta = meta or {}
         self.chunk = 8 if device.type == "cpu" else 32  # crops per network call (fixed: see encoding.py)
+        # what the work after the search cost on the last requests (seconds; doubts, then the uncertainty
+        # and the objects): under a deadline the search stops early enough to leave that much
+        self._doubt_costs: collections.deque[float] = collections.deque(maxlen=16)  # the doubts, s
+        self._after_costs: collections.deque[float] = collections.deque(maxlen=16)  # uncertainty + objects, s per graph
+        self._root_costs: collections.deque[float] = collections.deque(maxlen=16)  # root scoring, s per node
+        self._expansion_costs: collections.deque[float] = collections.deque(maxlen=16)  # a search's median expansion, s
+        self._backbone_costs: collections.deque[float] = collections.deque(maxlen=16)  # backbone, s per pixel
         # SO-Net score threshold used when a request leaves it unset: calibrated per checkpoint
         # on a validation split (model card); the paper's 0.7 for checkpoints that carry none
-        self.default_threshold = float(self.meta.get("threshold", 0.7))
+        self.default_threshold = float(self.meta.get("threshold", THRESHOLD_FALLBACK))
         # how far a child must score above its parent to be kept: calibrated per checkpoint on
         # validation frames (model card); 0 (the paper's strict "better than the parent") otherwise
         self.default_margin = float(self.meta.get("margin", 0.0))
@@ -121,6 +170,53 @@ class Refiner:
             version = "random-init"
         return cls(nets, dev, version, meta)
 
+    # ------------------------------------------------------------------ the worker's GPU hooks
+    @staticmethod
+    def bind_device(device: str) -> Optional[str]:
+        """Make ``device`` this process's current CUDA device (``torch.cuda.set_device``), so that
+        every implicit-device call (a ``torch.cuda.*`` call without a device, a library's scratch
+        buffers, the caching allocator) lands on this worker's GPU and no context is made on
+        GPU 0 by accident. The service's worker calls it before :meth:`load`. Returns a description
+        (None for the CPU)."""
+        if device in (None, "", "auto", "cpu"):
+            return None
+        dev = resolve_device(device)
+        if dev.type != "cuda":
+            return None
+        index = 0 if dev.index is None else dev.index
+        torch.cuda.set_device(index)
+        return f"cuda:{index} ({torch.cuda.get_device_name(index)})"
+
+    def warm_up(self) -> float:
+        """One real inference on a small built-in frame (every network, every kernel shape family
+        once), so that cuDNN / cuBLAS set-up and the allocator's first blocks are paid before the
+        first request. Seconds spent."""
+        t = time.perf_counter()
+        frame, initial = warm_up_frame()
+        self.refine(frame, initial, params=RefineParams(seed=0, iterations=1, branch=2))
+        self.assess(frame, initial)
+        self._synchronize()
+        # the deadline's cost estimates are learned per request: the warm-up (a tiny frame, one-off
+        # set-up costs) is no request
+        for costs in (self._doubt_costs, self._after_costs, self._root_costs, self._expansion_costs,
+                      self._backbone_costs):
+            costs.clear()
+        return time.perf_counter() - t
+
+    def release_memory(self) -> None:
+        """After an out-of-memory error (the failed request's tensors already freed by the caller):
+        return the CUDA caching allocator's unused blocks to the driver."""
+        import gc
+
+        gc.collect()
+        if self._device.type == "cuda":
+            torch.cuda.synchronize(self._device)
+            torch.cuda.empty_cache()
+
+    def _synchronize(self) -> None:
+        if self._device.type == "cuda":
+            torch.cuda.synchronize(self._device)
+
     def _uncertainty_graphs(self, tree) -> tuple[list, Optional[np.ndarray]]:
         """The graphs (and weights) the uncertainty map and object confidences are taken over."""
         return estimator_graphs(tree, self.uncertainty_estimator, self.uncertainty_temperature)
@@ -171,18 +267,50 @@ class Refiner:
                              f"pixels in the given foreground (params.foreground_gate) and were dropped as background")
         timings["graph"] = time.perf_counter() - t
 
-        enc = FrameEncoder(self.nets, frame.rgb, xyz, device=self._device, cache=params.cache, chunk=self.chunk)
-        timings["backbone"] = enc.backbone_time
-        ctx = OpContext(enc, params, foreground)
-        t = time.perf_counter()
-        tree = build_tree(ctx, root, np.random.default_rng(params.seed), deadline, should_stop=should_stop)
-        timings["tree"] = time.perf_counter() - t
-        timings["encoder"] = enc.net_time  # Node Encoder streams + heads + SplitNet decoder, all crops
-        timings.update(enc.timers)
+        doubts_s, after_per_graph = self.post_search_estimate()
+        # the doubts' time off the search's deadline; the uncertainty's grows with the tree, so the search
+        # counts it per graph as the tree grows
+        search_deadline = deadline - doubts_s if deadline is not None else None
+        # what the backbone (per pixel), the root's scoring (per graph node) and an expansion cost on recent
+        # frames: under a deadline none of them starts when it would end late. The backbone and the root's
+        # scoring are skipped only when even their fastest recent run would not fit (skipping teaches
+        # nothing new, so each skip also lowers the estimate: a machine that got faster is tried again)
+        root_estimate = min(self._root_costs, default=0.0) * root.num_nodes
+        backbone_estimate = min(self._backbone_costs, default=0.0) * initial.size
+        if (search_deadline is not None
+                and time.perf_counter() + DEADLINE_SAFETY * (backbone_estimate + root_estimate) >= search_deadline):
+            enc, tree = None, unscored_root(root)  # no time for the networks: the initial as it is, partial
+            timings["backbone"] = timings["tree"] = 0.0
+            if self._backbone_costs:
+                self._backbone_costs.append(0.9 * min(self._backbone_costs))
+            if self._root_costs:
+                self._root_costs.append(0.9 * min(self._root_costs))
+        else:
+            enc = FrameEncoder(self.nets, frame.rgb, xyz, device=self._device, cache=params.cache,
+                               chunk=self.chunk, sync_timers=self.sync_timers)
+            timings["backbone"] = enc.backbone_time
+            self._backbone_costs.append(enc.backbone_time / initial.size)
+            ctx = OpContext(enc, params, foreground)
+            t = time.perf_counter()
+            tree = build_tree(ctx, root, np.random.default_rng(params.seed), search_deadline,
+                              should_stop=should_stop, root_estimate_s=root_estimate,
+                              expansion_estimate_s=_median(self._expansion_costs),
+                              post_s_per_graph=after_per_graph)
+            if tree.root_s > 0:
+                self._root_costs.append(tree.root_s / root.num_nodes)
+            elif not params.use_sgs and tree.expansion_s > 0 and tree.stats.expansions:
+                # no root scoring to learn from: the first expansion, which encoded the root, stands in
+                self._root_costs.append(tree.first_expansion_s / root.num_nodes)
+            if tree.expansion_s > 0:
+                self._expansion_costs.append(tree.expansion_s)
+            timings["tree"] = time.perf_counter() - t
+            timings["encoder"] = enc.net_time  # Node Encoder streams + heads + SplitNet decoder, all crops
+            timings.update(enc.timers)
 
         t = time.perf_counter()
         best = tree.nodes[tree.best(params.use_sgs)]
-        late = deadline is not None and time.perf_counter() >= deadline
+        n_graphs = len(tree.nodes) + len(tree.rejected)
+        late = deadline is not None and time.perf_counter() + doubts_s + after_per_graph * n_graphs >= deadline
         if tree.partial or late:  # no time left for the doubts: the estimator falls back to "scored"
             doubts, doubt_map = None, None
         else:
@@ -208,7 +336,13 @@ class Refiner:
                                       doubts={k: float(v) for k, v in zip(DOUBT_KINDS, d)}))
         timings["uncertainty"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
-        if tree.partial:
+        if doubts is not None:
+            self._doubt_costs.append(timings["doubts"])
+        self._after_costs.append(timings["uncertainty"] / max(1, n_graphs))
+        if tree.partial and tree.root_s == 0 and params.use_sgs:
+            notes.append("no time left to score the initial segmentation before the deadline: it is returned "
+                         "as it was (score 0)")
+        elif tree.partial:
             notes.append("stopped early (deadline or cancellation): best graph found so far")
         if doubts is None and self.uncertainty_estimator == "evidence":
             notes.append("no time left for the SO-Nets' doubts: confidences and uncertainty are the search's "
@@ -221,6 +355,12 @@ class Refiner:
                             score=best.score, stats=tree.stats, timings=timings, partial=tree.partial,
                             notes=notes, model_version=self.version, tree=tree if keep_tree else None,
                             doubt_map=doubt_map)
+
+    def post_search_estimate(self) -> tuple[float, float]:
+        """What the work after the search is expected to take: the doubts (seconds) and the uncertainty
+        map with the objects (seconds per graph of the tree), the largest of the last requests'
+        (0 before the first)."""
+        return max(self._doubt_costs, default=0.0), max(self._after_costs, default=0.0)
 
     # ------------------------------------------------------------------ score
     def score(self, frame: Frame, labels: np.ndarray, foreground: Optional[np.ndarray] = None) -> float:
@@ -281,7 +421,8 @@ class Refiner:
         assert len(kept) == len(graph.masks)
         timings["graph"] = time.perf_counter() - t
 
-        enc = FrameEncoder(self.nets, frame.rgb, xyz, device=self._device, cache=True, chunk=self.chunk)
+        enc = FrameEncoder(self.nets, frame.rgb, xyz, device=self._device, cache=True, chunk=self.chunk,
+                           sync_timers=self.sync_timers)
         timings["backbone"] = enc.backbone_time
         ctx = OpContext(enc, params, foreground)
         score = score_graphs(ctx, [graph], [enc.new_scope()], expandable=False)[0]
@@ -358,3 +499,8 @@ class Refiner:
         if plane is None:
             return None
         return foreground_mask(xyz, plane, valid=valid)
+
+
+def _median(xs) -> float:
+    """The median of ``xs`` (0 when empty)."""
+    return float(np.median(list(xs))) if len(xs) else 0.0

@@ -46,6 +46,9 @@ class SampleTree:
     # children SGS-Net scored and turned down (not part of the tree; their parent is set, they
     # are nobody's child): the alternatives the search weighed, used by the uncertainty estimates
     rejected: list[TreeNode] = field(default_factory=list)
+    root_s: float = 0.0  # seconds the root's encoding and scoring took (0: not scored)
+    expansion_s: float = 0.0  # the median leaf expansion of this search, seconds (0: none measured)
+    first_expansion_s: float = 0.0  # the first leaf expansion, seconds (0: none measured)
 
     def leaves(self) -> list[int]:
         return [i for i, n in enumerate(self.nodes) if not n.children]
@@ -55,6 +58,11 @@ class SampleTree:
         if not use_sgs:
             return len(self.nodes) - 1
         return int(max(range(len(self.nodes)), key=lambda i: (self.nodes[i].score, -i)))
+
+
+# an expansion's cost varies by ±50 % between two of a search (measured with another CPU-heavy process
+# beside the engine): under a deadline one starts only when 1.5 × its estimate still fits
+DEADLINE_SAFETY = 1.5
 
 
 def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[dict]],
@@ -106,9 +114,15 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
 
 def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
                deadline: Optional[float] = None, clock: Callable[[], float] = time.perf_counter,
-               should_stop: Optional[Callable[[], bool]] = None) -> SampleTree:
+               should_stop: Optional[Callable[[], bool]] = None, root_estimate_s: float = 0.0,
+               expansion_estimate_s: float = 0.0, post_s_per_graph: float = 0.0) -> SampleTree:
     """Run the search. ``deadline`` is an absolute ``clock()`` time (None: no deadline);
-    ``should_stop()`` (e.g. "the client went away") is polled at the same points."""
+    ``should_stop()`` (e.g. "the client went away") is polled at the same points. When not even
+    the root's scoring (expected to take ``root_estimate_s``) fits before the deadline, nothing is
+    scored: the tree is the unscored root (score 0), flagged partial. No leaf expansion starts that
+    would end past the deadline, judged by the longest one so far (before the first: the larger of
+    the root's scoring, work of the same kind, and ``expansion_estimate_s``, the caller's history),
+    with ``post_s_per_graph`` × the graphs the tree then holds left for the work after the search."""
     p: RefineParams = ctx.params
     enc = ctx.enc
     stats = TreeStats()
@@ -117,25 +131,40 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     # graph built and encoded from scratch, all SO-Nets run on each expanded leaf, the parent
     # re-scored in each comparison. The results are the same as in cached mode (asserted by the tests).
     paper_style = not enc.cache_enabled
+    t_root = clock()
+    if use_sgs and deadline is not None and t_root + DEADLINE_SAFETY * root_estimate_s >= deadline:
+        return unscored_root(root, enc.hits, enc.misses)
     root_score = score_graphs(ctx, [root], [enc.new_scope()])[0] if use_sgs else 0.0
-    tree = SampleTree([TreeNode(root, root_score, None, "root", 0)], stats)
+    t_root = clock() - t_root
+    tree = SampleTree([TreeNode(root, root_score, None, "root", 0)], stats, root_s=t_root if use_sgs else 0.0)
     total_nodes, total_edges = root.num_nodes, root.num_edges
     ops = [o for o in p.ops if o != "add" or ctx.foreground is not None]
     stop = total_nodes > p.max_nodes or total_edges > p.max_edges
     stats.budget_exhausted = stop
     rejected: set[frozenset] = set()  # keysets SGS-Net already turned down (not scored again)
-    longest, started = 0.0, None  # the longest leaf expansion so far; when the last one started (clock s)
+    # the leaf expansions timed so far (seconds, nodes of the leaf's graph), when the last one started
+    # (clock s) and its leaf's nodes
+    measured: list[tuple[float, int]] = []
+    started, last_nodes = None, 1
 
     for _k in range(p.iterations):
         if stop:
             break
         for leaf_id in tree.leaves():
-            if deadline is not None:
-                now = clock()
-                if started is not None:
-                    longest = max(longest, now - started)
-                started = now
-            if (deadline is not None and now + longest >= deadline) or (should_stop is not None and should_stop()):
+            now = clock()
+            if started is not None:
+                measured.append((now - started, last_nodes))
+            leaf = tree.nodes[leaf_id]
+            started, last_nodes = now, leaf.graph.num_nodes
+            # the costliest expansion so far, scaled up to this leaf's size (leaves grow as the search
+            # splits masks; never scaled down: an expansion's fixed costs stay). Before the first: the
+            # root's scoring or the caller's history; without SGS-Net nothing encoded the root, so its
+            # encoding falls to the first expansion
+            longest = (max(t * max(1.0, last_nodes / n) for t, n in measured) if measured else
+                       max(t_root, expansion_estimate_s, 0.0 if use_sgs else root_estimate_s))
+            after = post_s_per_graph * (len(tree.nodes) + len(tree.rejected) + p.branch)
+            if ((deadline is not None and now + DEADLINE_SAFETY * longest + after >= deadline)
+                    or (should_stop is not None and should_stop())):
                 tree.partial = True
                 stop = True
                 break
@@ -174,11 +203,13 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             stats.expansions += 1
             if use_sgs:
                 graphs = [c for _, c in children]
-                if paper_style:  # ... and scores the parent again beside its children (same score)
-                    graphs = [g] + graphs
+                if paper_style:  # ... and scores the parent again in each comparison (the same score).
+                    # A call of its own: the children's batch has the same make-up in both modes, so
+                    # their scores are the same bit for bit (a GEMM's rounding depends on its rows)
+                    score_graphs(ctx, [g], [enc.new_scope()], expandable=False)
                 # children of the last iteration are never expanded: nothing to prepare for them
                 scores = score_graphs(ctx, graphs, [enc.new_scope() for _ in graphs],
-                                      expandable=_k < p.iterations - 1)[len(graphs) - len(children):]
+                                      expandable=_k < p.iterations - 1)
             else:
                 scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
             for (op, child), s in zip(children, scores):
@@ -199,11 +230,29 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             if stop:
                 break
 
+    if started is not None and not tree.partial:  # the last leaf visited counts too
+        measured.append((clock() - started, last_nodes))
+    tree.expansion_s = float(np.median([t for t, _ in measured])) if measured else 0.0
+    tree.first_expansion_s = measured[0][0] if measured else 0.0
+    _finish_stats(tree, total_nodes, total_edges, enc)
+    return tree
+
+
+def unscored_root(root: SegGraph, cache_hits: int = 0, cache_misses: int = 0) -> SampleTree:
+    """The tree of a search that had no time to score anything: the root alone, score 0, partial."""
+    tree = SampleTree([TreeNode(root, 0.0, None, "root", 0)], TreeStats(), partial=True)
+    _finish_stats(tree, root.num_nodes, root.num_edges, None)
+    tree.stats.cache_hits, tree.stats.cache_misses = cache_hits, cache_misses
+    return tree
+
+
+def _finish_stats(tree: SampleTree, total_nodes: int, total_edges: int, enc) -> None:
+    stats = tree.stats
     stats.graphs = len(tree.nodes)
     stats.nodes = total_nodes
     stats.edges = total_edges
     stats.leaves = len(tree.leaves())
     stats.depth = max(n.depth for n in tree.nodes)
-    stats.cache_hits = enc.hits
-    stats.cache_misses = enc.misses
-    return tree
+    if enc is not None:
+        stats.cache_hits = enc.hits
+        stats.cache_misses = enc.misses

@@ -8,8 +8,9 @@ H×W with 0 or NaN invalid; point cloud float32 H×W×3 metres in the camera fra
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any, Iterable, Optional
 
 import numpy as np
 
@@ -72,6 +73,36 @@ class Intrinsics:
         return cls(f, f, (width - 1) / 2.0, (height - 1) / 2.0)
 
 
+# --------------------------------------------------------------------------- back-projection (geometry.py re-exports it)
+def depth_to_xyz(depth: np.ndarray, intrinsics: Intrinsics, min_depth: float = 0.05,
+                 max_depth: float = 20.0) -> np.ndarray:
+    """float32 H×W depth (metres) → float32 H×W×3 organized point cloud.
+
+    X = (u − cx)·Z/fx, Y = (v − cy)·Z/fy, Z = depth, with u the column and v the
+    row of the pixel. Invalid depth (0, negative, NaN, ±inf, or outside
+    [min_depth, max_depth]) gives the point (0, 0, 0).
+    """
+    d = np.asarray(depth)
+    if d.ndim == 3 and d.shape[2] == 1:
+        d = d[..., 0]
+    if d.ndim != 2:
+        raise InputError("depth", f"expected an H×W depth image, got shape {d.shape}")
+    if not (np.issubdtype(d.dtype, np.floating) or np.issubdtype(d.dtype, np.integer)):
+        raise InputError("depth", f"expected float metres, got dtype {d.dtype}")
+    z = d.astype(np.float32, copy=False)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(z) & (z >= min_depth) & (z <= max_depth)
+    z = np.where(ok, z, np.float32(0.0))
+    h, w = z.shape
+    u = (np.arange(w, dtype=np.float32) - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx)
+    v = (np.arange(h, dtype=np.float32) - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy)
+    xyz = np.empty((h, w, 3), dtype=np.float32)
+    xyz[..., 0] = z * u[None, :]
+    xyz[..., 1] = z * v[:, None]
+    xyz[..., 2] = z
+    return xyz
+
+
 @dataclass
 class Frame:
     """One RGB-D observation: RGB plus depth (with intrinsics) or a point cloud.
@@ -113,7 +144,7 @@ class Frame:
             if d.shape != (h, w):
                 raise InputError("depth", f"expected shape {(h, w)} to match rgb, got {d.shape}")
             if not np.issubdtype(d.dtype, np.floating):
-                raise InputError("depth", f"expected float metres, got dtype {d.dtype} (decode PNG millimetres with rice_engine.io)")
+                raise InputError("depth", f"expected float metres, got dtype {d.dtype} (decode PNG millimetres with rice_engine.image_io)")
             self.depth = np.ascontiguousarray(d, dtype=np.float32)
             if self.xyz is None and self.intrinsics is None:
                 raise InputError("intrinsics", "required with a depth image (to back-project it)")
@@ -138,8 +169,6 @@ class Frame:
     def point_cloud(self) -> np.ndarray:
         """float32 H×W×3, invalid points are 0. Computed once from depth if needed."""
         if self.xyz is None:
-            from .geometry import depth_to_xyz
-
             assert self.depth is not None and self.intrinsics is not None
             self.xyz = depth_to_xyz(self.depth, self.intrinsics)
         return self.xyz
@@ -176,99 +205,175 @@ def relabel_sequential(labels: np.ndarray) -> np.ndarray:
     return lut[labels]
 
 
+# --------------------------------------------------------------------------- the parameter schema
+@dataclass(frozen=True)
+class ParamSpec:
+    """One tree / budget parameter as every surface sees it: ``RefineParams``'s field metadata.
+
+    The REST model, the protobuf mapping, the CLI flags and the checks of the client and the
+    viewer's form are derived from these (tests/test_param_schema.py holds every surface to them).
+    """
+
+    name: str
+    kind: str  # int | float | bool | ops (a subset of ALL_OPS)
+    default: Any  # the dataclass default (None: resolved later, see ``source``)
+    doc: str  # what it does, one phrase (REST descriptions, CLI help)
+    lo: Optional[float] = None  # bounds, inclusive (None: unbounded)
+    hi: Optional[float] = None
+    lo_open: bool = False  # ``lo`` itself is refused (deadline_ms > 0)
+    # where the default comes from: paper (its appendix), checkpoint (None = the checkpoint's calibrated
+    # value, ``fallback`` for a checkpoint that carries none), engine (this implementation), server (its limit)
+    source: str = "paper"
+    fallback: Any = None
+    unit: str = ""  # px | m | ms
+    wire: Optional[str] = "tree"  # where requests carry it: tree | budget | top (the request itself) | None (engine only)
+    clamped: bool = False  # the server lowers larger values to its limit, with a note
+    operating_point: bool = False  # a calibrated acceptance rule: ``rice eval`` runs the experiments at any value
+
+    @property
+    def flag(self) -> str:
+        """The command-line flag: ``--min-cut-step``."""
+        return "--" + self.name.replace("_", "-")
+
+    @property
+    def optional(self) -> bool:
+        """None is a value (unset: resolved by the engine or the server)."""
+        return self.default is None
+
+    def range_text(self) -> str:
+        def num(x: float) -> str:
+            return "2**63 - 1" if x == 2**63 - 1 else f"{x:g}"
+
+        if self.kind == "ops":
+            return "a non-empty subset of " + ", ".join(ALL_OPS)
+        if self.lo is None and self.hi is None:
+            return ""
+        if self.hi is None:
+            return f"{'>' if self.lo_open else '>='} {num(self.lo)}"
+        return f"in [{num(self.lo)}, {num(self.hi)}]"
+
+    def default_text(self) -> str:
+        if self.source == "checkpoint":
+            fb = "" if self.fallback is None else f"; {self.fallback:g} for a checkpoint without one"
+            return f"the checkpoint's calibrated value, see its model card{fb}"
+        if self.default is None:
+            return "none; a server applies its limit" if self.source == "server" else "none"
+        if self.kind == "ops":
+            return "all"
+        if self.kind == "bool":
+            return "true" if self.default else "false"
+        return f"{self.default:g}" if isinstance(self.default, float) else str(self.default)
+
+    def describe(self) -> str:
+        """doc, range and default in one line (REST descriptions, CLI help)."""
+        rng = self.range_text()
+        unit = f" {self.unit}" if self.unit and rng and self.kind != "ops" else ""
+        extra = "; clamped to the server's limit" if self.clamped else ""
+        return f"{self.doc}" + (f"; {rng}{unit}" if rng else "") + f" (default: {self.default_text()}{extra})"
+
+
+def _param(default: Any, kind: str, doc: str, **meta: Any) -> Any:
+    """A ``RefineParams`` field with its schema metadata (see :class:`ParamSpec`)."""
+    return field(default=default, metadata={"param": dict(kind=kind, doc=doc, **meta)})
+
+
+THRESHOLD_FALLBACK = 0.7  # the paper's SO-Net threshold: for a checkpoint that carries no calibrated one
+
+
 @dataclass
 class RefineParams:
-    """Sample-tree parameters (paper appendix defaults)."""
+    """Sample-tree parameters (paper appendix defaults).
 
-    iterations: int = 3  # K
-    branch: int = 3  # B
-    perturbations: int = 3
-    threshold: Optional[float] = None  # None: the checkpoint's calibrated value (paper: 0.7)
-    max_nodes: int = 350
-    max_edges: int = 1750
-    deadline_ms: Optional[float] = None
-    seed: int = 0
-    cache: bool = True
-    ops: tuple[str, ...] = ALL_OPS
-    min_size: int = 250  # pixels; smaller pieces are dropped
-    use_sgs: bool = True  # False: the ablation "SO-Nets only" (every child kept)
-    # a child is kept only if SGS-Net scores it more than ``margin`` above its parent;
-    # None: the checkpoint's calibrated value (0 for checkpoints that carry none: the paper's rule)
-    margin: Optional[float] = None
-    # the same for children made by the Add op (SGS-Net scores added masks too high on real
-    # frames: fragments of objects, unlabelled clutter); None: the checkpoint's (else ``margin``)
-    add_margin: Optional[float] = None
-    # the same for children made by the Merge and Delete ops; None: the checkpoint's (else ``margin``)
-    merge_margin: Optional[float] = None
-    delete_margin: Optional[float] = None
-    # a split is proposed only where the surfaces on the two sides of its cut lie at least this far
-    # apart (metres: a depth step or a crease; a printed edge has none); None: the checkpoint's
-    # calibrated value (0 = no check, for checkpoints that carry none)
-    min_cut_step: Optional[float] = None
-    # alternative cuts kept per mask (1: SplitNet's best cut only, the paper); with more, each
-    # split child draws one of the mask's cuts, so leaves can disagree about how to cut it
-    split_pool: int = 1
-    # with a foreground from the caller: an initial mask with less than this share of its pixels
-    # inside it is background and dropped before the search (0 = off); the caller's foreground
-    # says where the objects are, as a segmenter's own foreground bounds its instances
-    foreground_gate: float = 0.5
+    Every field is declared once, here, with its range, the source of its default and its doc
+    (``param_specs()``); the service's REST model, protobuf mapping and CLI flags derive from it.
+    """
+
+    iterations: int = _param(3, "int", "K, expansion iterations", lo=0, hi=1000, clamped=True)
+    branch: int = _param(3, "int", "B, children per leaf", lo=1, hi=1000, clamped=True)
+    perturbations: int = _param(3, "int", "operations per child", lo=1, hi=1000, clamped=True)
+    threshold: Optional[float] = _param(None, "float", "SO-Net score a perturbation needs", lo=0, hi=1,
+                                        source="checkpoint", fallback=THRESHOLD_FALLBACK, operating_point=True)
+    max_nodes: int = _param(350, "int", "tree node budget: total graph nodes in the tree", lo=1, hi=10**7,
+                            wire="budget", clamped=True)
+    max_edges: int = _param(1750, "int", "tree edge budget: total graph edges in the tree", lo=0, hi=10**8,
+                            wire="budget", clamped=True)
+    deadline_ms: Optional[float] = _param(None, "float", "wall-clock budget; a partial result (the best graph "
+                                          "so far) when it ends", lo=0, lo_open=True, unit="ms", wire="budget",
+                                          source="server")
+    seed: int = _param(0, "int", "same seed, same result", lo=0, hi=2**63 - 1, wire="top", source="engine")
+    cache: bool = _param(True, "bool", "false: build and encode every graph from scratch (the reference "
+                         "implementation's work pattern; same result, slower)", wire=None, source="engine")
+    ops: tuple[str, ...] = _param(ALL_OPS, "ops", "the operations the tree samples")
+    min_size: int = _param(250, "int", "minimum mask area; smaller pieces are dropped", lo=1, hi=10**7, unit="px",
+                           source="engine")
+    use_sgs: bool = _param(True, "bool", "false: the SO-Nets only ablation (every child kept)")
+    # the acceptance rules, calibrated per checkpoint (its model card)
+    margin: Optional[float] = _param(None, "float", "a child is kept only if SGS-Net scores it this much above its "
+                                     "parent (0 = the paper's strict rule)", lo=-1, hi=1, source="checkpoint",
+                                     fallback=0.0, operating_point=True)
+    # SGS-Net scores added masks too high on real frames (fragments of objects, unlabelled clutter)
+    add_margin: Optional[float] = _param(None, "float", "the same for children made by the Add op (shipped: 0.1 "
+                                         "with a foreground, 1.0 = no adds when the engine estimates the "
+                                         "foreground; else margin)", lo=-1, hi=1, source="checkpoint",
+                                         operating_point=True)
+    merge_margin: Optional[float] = _param(None, "float", "the same for children made by the Merge op (else "
+                                           "margin)", lo=-1, hi=1, source="checkpoint", operating_point=True)
+    delete_margin: Optional[float] = _param(None, "float", "the same for children made by the Delete op (else "
+                                            "margin)", lo=-1, hi=1, source="checkpoint", operating_point=True)
+    # a depth step or a crease; a printed edge has none
+    min_cut_step: Optional[float] = _param(None, "float", "a split is proposed only where the surfaces on the two "
+                                           "sides of its cut lie at least this far apart (0 = no check)", lo=0, hi=1,
+                                           unit="m", source="checkpoint", fallback=0.0, operating_point=True)
+    # with more than one, each split child draws one of the mask's cuts
+    split_pool: int = _param(1, "int", "alternative cuts kept per mask (1: SplitNet's best cut only, the paper); "
+                             "more lets the tree's leaves disagree about a cut", lo=1, hi=5, source="engine",
+                             operating_point=True)
+    # the caller's foreground says where the objects are, as a segmenter's own foreground bounds its instances
+    foreground_gate: float = _param(0.5, "float", "with a foreground from the caller: initial masks with less "
+                                    "than this share of their pixels in it are dropped as background before the "
+                                    "search (0 = off)", lo=0, hi=1, source="engine", operating_point=True)
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> "RefineParams":
-        def _int(name: str, lo: int, hi: int) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise InputError(f"params.{name}", f"expected an integer, got {v!r}")
-            if not lo <= v <= hi:
-                raise InputError(f"params.{name}", f"must lie in [{lo}, {hi}], got {v}")
-            setattr(self, name, int(v))
-
-        _int("iterations", 0, 1000)
-        _int("branch", 1, 1000)
-        _int("perturbations", 1, 1000)
-        _int("max_nodes", 1, 10**7)
-        _int("max_edges", 0, 10**8)
-        _int("seed", 0, 2**63 - 1)
-        _int("min_size", 1, 10**7)
-        _int("split_pool", 1, 5)
-        def _num(name: str, lo: float, hi: float, unit: str = "") -> None:  # optional number in [lo, hi]
-            v = getattr(self, name)
-            if v is None:
-                return
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)):
-                raise InputError(f"params.{name}", f"expected a number{unit}, got {v!r}")
-            if not lo <= float(v) <= hi:
-                raise InputError(f"params.{name}", f"must lie in [{lo:g}, {hi:g}]{unit}, got {v}")
-            setattr(self, name, float(v))
-
-        _num("threshold", 0.0, 1.0)
-        _num("margin", -1.0, 1.0)
-        _num("add_margin", -1.0, 1.0)
-        _num("merge_margin", -1.0, 1.0)
-        _num("delete_margin", -1.0, 1.0)
-        _num("min_cut_step", 0.0, 1.0, " (metres)")
-        if self.foreground_gate is None:
-            raise InputError("params.foreground_gate", "expected a share in [0, 1] (0 = off), got None")
-        _num("foreground_gate", 0.0, 1.0)
-        if self.deadline_ms is not None:
-            if isinstance(self.deadline_ms, bool) or not isinstance(self.deadline_ms, (int, float, np.floating)):
-                raise InputError("params.deadline_ms", f"expected a number of milliseconds, got {self.deadline_ms!r}")
-            if not np.isfinite(self.deadline_ms) or self.deadline_ms <= 0:
-                raise InputError("params.deadline_ms", f"must be positive, got {self.deadline_ms}")
-            self.deadline_ms = float(self.deadline_ms)
-        if isinstance(self.ops, str):
-            self.ops = (self.ops,)
-        if not isinstance(self.ops, (tuple, list, set, frozenset)):
-            raise InputError("params.ops", f"expected a list of operations from {list(ALL_OPS)}, got {self.ops!r}")
-        ops = tuple(self.ops)
-        bad = [o for o in ops if o not in ALL_OPS]
-        if bad or not ops:
-            raise InputError("params.ops", f"expected a non-empty subset of {list(ALL_OPS)}, got {list(ops)}")
-        self.ops = tuple(o for o in ALL_OPS if o in ops)
-        self.cache = bool(self.cache)
-        self.use_sgs = bool(self.use_sgs)
+        """Check every field against its schema range (``param_specs()``); coerce to the declared type."""
+        for s in param_specs():
+            v = getattr(self, s.name)
+            where = f"params.{s.name}"
+            if s.kind == "int":
+                if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                    raise InputError(where, f"expected an integer, got {v!r}")
+                if not s.lo <= v <= s.hi:
+                    raise InputError(where, f"must lie in [{s.lo}, {s.hi}], got {v}")
+                setattr(self, s.name, int(v))
+            elif s.kind == "float":
+                unit = {"m": " (metres)", "ms": " of milliseconds"}.get(s.unit, "")
+                if v is None:
+                    if s.optional:
+                        continue
+                    raise InputError(where, f"expected a number {s.range_text()} (default {s.default_text()}), "
+                                            "got None")
+                if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)):
+                    raise InputError(where, f"expected a number{unit}, got {v!r}")
+                if s.lo_open:
+                    if not np.isfinite(v) or v <= s.lo:
+                        raise InputError(where, f"must be positive, got {v}")
+                elif not s.lo <= float(v) <= s.hi:
+                    raise InputError(where, f"must lie in [{s.lo:g}, {s.hi:g}]{unit}, got {v}")
+                setattr(self, s.name, float(v))
+            elif s.kind == "bool":
+                setattr(self, s.name, bool(v))
+            elif s.kind == "ops":
+                if isinstance(v, str):
+                    v = (v,)
+                if not isinstance(v, (tuple, list, set, frozenset)):
+                    raise InputError(where, f"expected a list of operations from {list(ALL_OPS)}, got {v!r}")
+                ops = tuple(v)
+                bad = [o for o in ops if o not in ALL_OPS]
+                if bad or not ops:
+                    raise InputError(where, f"expected a non-empty subset of {list(ALL_OPS)}, got {list(ops)}")
+                setattr(self, s.name, tuple(o for o in ALL_OPS if o in ops))
         return self
 
     def margin_for(self, op: str) -> float:
@@ -306,6 +411,50 @@ class RefineParams:
         if unknown:
             raise InputError("params", f"unknown field(s) {unknown}; known: {sorted(names)}")
         return cls(**d)
+
+
+@functools.lru_cache(maxsize=None)
+def param_specs() -> tuple[ParamSpec, ...]:
+    """The schema of every ``RefineParams`` field, in declaration order."""
+    return tuple(ParamSpec(name=f.name, default=f.default, **f.metadata["param"]) for f in dataclasses.fields(RefineParams))
+
+
+def param_spec(name: str) -> ParamSpec:
+    """One field's schema; KeyError for a name ``RefineParams`` lacks."""
+    for s in param_specs():
+        if s.name == name:
+            return s
+    raise KeyError(name)
+
+
+def add_param_flags(parser: Any, names: Iterable[str]) -> None:
+    """One command-line flag per named ``RefineParams`` field (``min_cut_step`` → ``--min-cut-step``), its help
+    from the schema; every default None (unset: the engine's, or the server's, default). A bool field gives
+    ``--use-sgs`` / ``--no-use-sgs``; ``ops`` takes a comma-separated list. Read back with :func:`params_from_flags`."""
+    import argparse
+
+    for name in names:
+        s = param_spec(name)
+        help_ = s.describe().replace("%", "%%")
+        if s.kind == "bool":
+            parser.add_argument(s.flag, action=argparse.BooleanOptionalAction, default=None, help=help_)
+        elif s.kind == "ops":
+            parser.add_argument(s.flag, default=None, metavar="OP[,OP...]", help=help_ + "; comma-separated")
+        else:
+            parser.add_argument(s.flag, type=int if s.kind == "int" else float, default=None, help=help_)
+
+
+def params_from_flags(args: Any, names: Iterable[str]) -> dict[str, Any]:
+    """The named ``RefineParams`` fields the command line set (see :func:`add_param_flags`)."""
+    out: dict[str, Any] = {}
+    for name in names:
+        v = getattr(args, name, None)
+        if v is None:
+            continue
+        if param_spec(name).kind == "ops":
+            v = tuple(o.strip() for o in str(v).split(",") if o.strip())
+        out[name] = v
+    return out
 
 
 @dataclass

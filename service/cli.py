@@ -11,6 +11,7 @@ SERVICE_COMMANDS = [
     "service.client_cli",  # rice client | demo
     "service.loadtest",    # rice loadtest
     "service.bench",       # rice bench-service
+    "service.bag_cli",     # rice bag
 ]
 
 

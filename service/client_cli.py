@@ -12,7 +12,8 @@ from typing import Any, Optional
 import numpy as np
 
 import rice_engine
-from rice_engine import io as rio
+from rice_engine import image_io as rio
+from rice_engine.types import add_param_flags, param_specs, params_from_flags
 
 DEMO_FRAME = Path(rice_engine.__file__).resolve().parent / "assets" / "demo"
 DEFAULT_URL = "http://127.0.0.1:8080"
@@ -72,15 +73,12 @@ def write_outputs(out_dir: Path, out: Any, rgb: Optional[np.ndarray] = None,
 
 
 # --------------------------------------------------------------------------- rice client
+WIRE_PARAMS = tuple(s.name for s in param_specs() if s.wire)  # the RefineParams fields a request carries
+
+
 def _params_from_args(a: argparse.Namespace) -> dict[str, Any]:
-    p = {k: getattr(a, k) for k in ("iterations", "branch", "perturbations", "threshold", "max_nodes",
-                                     "max_edges", "min_size", "margin", "add_margin", "merge_margin",
-                                     "delete_margin", "min_cut_step", "split_pool",
-                                     "foreground_gate")
-         if getattr(a, k) is not None}
-    if a.ops:
-        p["ops"] = a.ops.split(",")
-    return p
+    """The tree / budget fields set on the command line (seed and deadline_ms travel apart)."""
+    return params_from_flags(a, [n for n in WIRE_PARAMS if n not in ("seed", "deadline_ms")])
 
 
 def _intrinsics(text: Optional[str]):
@@ -256,27 +254,7 @@ def register(subparsers) -> None:
     f.add_argument("--intrinsics", help="fx,fy,cx,cy or a JSON file")
     f.add_argument("--depth-scale", type=float, default=None, help="metres per depth PNG unit (default 0.001)")
     t = p.add_argument_group("refinement")
-    t.add_argument("--seed", type=int, default=None)
-    t.add_argument("--deadline-ms", type=float, default=None)
-    for name, typ in (("iterations", int), ("branch", int), ("perturbations", int), ("threshold", float),
-                      ("max-nodes", int), ("max-edges", int), ("min-size", int)):
-        t.add_argument(f"--{name}", type=typ, default=None)
-    t.add_argument("--ops", default=None, help="comma-separated subset of split,merge,delete,add")
-    t.add_argument("--margin", type=float, default=None,
-                   help="SGS-Net score a child needs above its parent, in [-1, 1] (default: the checkpoint's)")
-    t.add_argument("--add-margin", type=float, default=None,
-                   help="the same for the Add op's children, in [-1, 1] (default: the checkpoint's)")
-    for op in ("merge", "delete"):
-        t.add_argument(f"--{op}-margin", type=float, default=None,
-                       help=f"the same for the {op.capitalize()} op's children, in [-1, 1] (default: the checkpoint's)")
-    t.add_argument("--min-cut-step", type=float, default=None,
-                   help="metres of surface step a split needs along its cut, in [0, 1]; 0 = off "
-                        "(default: the checkpoint's)")
-    t.add_argument("--split-pool", type=int, default=None,
-                   help="alternative cuts kept per mask, 1-5 (default 1: SplitNet's best cut only)")
-    t.add_argument("--foreground-gate", type=float, default=None,
-                   help="with --foreground: initial masks with less than this share in it are dropped, in [0, 1]; "
-                        "0 = off (default 0.5)")
+    add_param_flags(t, WIRE_PARAMS)  # one flag per RefineParams field a request carries, from its schema
     p.add_argument("--score", action="store_true",
                    help="POST /v1/score (gRPC Score): SGS-Net's quality estimate of the labels, keep probability "
                         "per mask and uncovered foreground regions; writes score.json and missed_labels.png")

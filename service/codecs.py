@@ -18,18 +18,18 @@ import math
 import re
 import uuid
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal, Optional
+from typing import Annotated, Any, Callable, Literal, Optional, Union
 
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, create_model
 
-from rice_client.images import sniff
-from rice_engine import io as rio
-from rice_engine.types import (Frame, InputError, Intrinsics, RefineParams, RefineResult, ScoreResult,
-                               validate_labels)
+from rice_engine import image_io as rio
+from rice_engine.types import (ALL_OPS, Frame, InputError, Intrinsics, ParamSpec, RefineParams, RefineResult,
+                               ScoreResult, param_spec, param_specs, validate_labels)
 
 from .config import Settings
 from .errors import InvalidRequest
+from .jobs import RefineJob, ScoreJob
 
 OUTPUT_NAMES = ("labels", "uncertainty", "contour_mean")
 DEFAULT_OUTPUTS = ("labels", "uncertainty")
@@ -78,50 +78,46 @@ class IntrinsicsIn(_Strict):
     cy: Num = Field(description="principal point y (pixels)", examples=[241.3109])
 
 
-class TreeIn(_Strict):
-    iterations: Optional[Int] = Field(None, ge=0, description="K, expansion iterations (default 3; clamped)")
-    branch: Optional[Int] = Field(None, ge=1, description="B, children per leaf (default 3; clamped)")
-    perturbations: Optional[Int] = Field(None, ge=1, description="operations per child (default 3; clamped)")
-    threshold: Optional[Num] = Field(None, ge=0, le=1, description="SO-Net score threshold (default: the checkpoint's calibrated value, see its model card; 0.7 for a checkpoint without one)")
-    ops: Optional[list[Literal["split", "merge", "delete", "add"]]] = Field(None, min_length=1)
-    min_size: Optional[Int] = Field(None, ge=1, description="pixels; smaller pieces are dropped (default 250)")
-    use_sgs: Optional[Bool] = Field(None, description="false: SO-Nets only ablation")
-    # the acceptance rules, calibrated per checkpoint (its model card); unset: the checkpoint's value
-    margin: Optional[Num] = Field(None, ge=-1, le=1, description="a child is kept only if SGS-Net scores it this much "
-                                  "above its parent (default: the checkpoint's calibrated value, 0.05 shipped; "
-                                  "0 = the paper's rule)")
-    add_margin: Optional[Num] = Field(None, ge=-1, le=1, description="the same for children made by the Add op "
-                                      "(default: the checkpoint's: 0.1 shipped with a foreground, 1.0 = no adds "
-                                      "when the engine estimates the foreground; else margin)")
-    merge_margin: Optional[Num] = Field(None, ge=-1, le=1, description="the same for children made by the Merge "
-                                        "op (default: the checkpoint's; else margin)")
-    delete_margin: Optional[Num] = Field(None, ge=-1, le=1, description="the same for children made by the "
-                                         "Delete op (default: the checkpoint's; else margin)")
-    min_cut_step: Optional[Num] = Field(None, ge=0, le=1, description="metres: a split is proposed only where the "
-                                        "surfaces on the two sides of its cut lie this far apart (default: the "
-                                        "checkpoint's, 0 = no check shipped)")
-    split_pool: Optional[Int] = Field(None, ge=1, le=5, description="alternative cuts kept per mask (default 1: "
-                                      "SplitNet's best cut only); more lets the tree's leaves disagree about a cut")
-    foreground_gate: Optional[Num] = Field(None, ge=0, le=1, description="with a foreground in the request: initial "
-                                           "masks with less than this share of their pixels in it are dropped as "
-                                           "background before the search (default 0.5; 0 = off)")
+# TreeIn and BudgetIn are derived from RefineParams's schema (rice_engine.types.param_specs): a field declared
+# there with wire="tree" / "budget" is a field here, with the same range, doc and default text
+_KIND = {"int": Int, "float": Num, "bool": Bool, "ops": list[Literal[ALL_OPS]]}
 
 
-class BudgetIn(_Strict):
-    max_nodes: Optional[Int] = Field(None, ge=1, description="tree node budget (default 350; clamped)")
-    max_edges: Optional[Int] = Field(None, ge=0, description="tree edge budget (default 1750; clamped)")
-    deadline_ms: Optional[Num] = Field(None, gt=0, description="wall-clock budget; a partial result when it ends")
+def _param_field(spec: ParamSpec) -> tuple[Any, Any]:
+    """(annotation, Field) of one RefineParams field in the REST model: optional (unset = the engine's default)."""
+    kw: dict[str, Any] = {}
+    if spec.lo is not None:
+        kw["gt" if spec.lo_open else "ge"] = spec.lo
+    if spec.hi is not None:
+        kw["le"] = spec.hi
+    if spec.kind == "ops":
+        kw["min_length"] = 1
+    return Optional[_KIND[spec.kind]], Field(None, description=spec.describe(), **kw)
 
 
-class OptionsIn(_Strict):
-    """The JSON ``params`` part of a multipart request (the same fields as the protobuf request)."""
+def _params_model(name: str, wire: str, doc: str) -> type[_Strict]:
+    fields = {s.name: _param_field(s) for s in param_specs() if s.wire == wire}
+    return create_model(name, __base__=_Strict, __doc__=doc, __module__=__name__, **fields)
+
+
+TreeIn = _params_model("TreeIn", "tree", "The sample tree's parameters and acceptance rules (``RefineParams``).")
+BudgetIn = _params_model("BudgetIn", "budget", "The compute budget (``RefineParams``).")
+
+
+class _FrameOptionsIn(_Strict):
+    """The fields every operation's ``params`` share: the request id and how to read the frame."""
 
     request_id: Optional[str] = Field(None, description="echoed back; 1-128 of A-Z a-z 0-9 . _ : -")
     intrinsics: Optional[IntrinsicsIn] = Field(None, description="required with a depth image")
     depth_scale: Optional[Num] = Field(None, gt=0, description="metres per depth PNG unit (default 0.001)")
+
+
+class OptionsIn(_FrameOptionsIn):
+    """The JSON ``params`` part of a multipart request (the same fields as the protobuf request)."""
+
     tree: TreeIn = Field(default_factory=TreeIn)
     budget: BudgetIn = Field(default_factory=BudgetIn)
-    seed: Optional[Int] = Field(None, ge=0, le=2**63 - 1, description="same seed, same result (default 0)")
+    seed: Optional[Int] = _param_field(param_spec("seed"))[1]
     outputs: Optional[list[Literal["labels", "uncertainty", "contour_mean"]]] = Field(
         None, description="arrays to return (default labels, uncertainty)")
     float_encoding: Literal["png", "raw"] = Field("png", description="uncertainty/contour_mean as PNG uint8 ×255 "
@@ -137,12 +133,9 @@ PARAMS_EXAMPLE = {
     "outputs": ["labels", "uncertainty"],
 }
 
-class ScoreOptionsIn(_Strict):
+class ScoreOptionsIn(_FrameOptionsIn):
     """The JSON ``params`` part of a ``/v1/score`` request (the same fields as ``rice.v1.ScoreRequest``)."""
 
-    request_id: Optional[str] = Field(None, description="echoed back; 1-128 of A-Z a-z 0-9 . _ : -")
-    intrinsics: Optional[IntrinsicsIn] = Field(None, description="required with a depth image")
-    depth_scale: Optional[Num] = Field(None, gt=0, description="metres per depth PNG unit (default 0.001)")
     min_size: Optional[Int] = Field(None, ge=1, description="pixels; smaller masks are not scored (default 250)")
     deadline_ms: Optional[Num] = Field(None, gt=0, description="wall-clock budget (default: the server's)")
 
@@ -151,15 +144,6 @@ SCORE_PARAMS_EXAMPLE = {
     "intrinsics": {"fx": 1066.778, "fy": 1067.487, "cx": 312.9869, "cy": 241.3109},
     "depth_scale": 0.0001,
 }
-
-_PARAM_PATH = {"iterations": "tree.iterations", "branch": "tree.branch", "perturbations": "tree.perturbations",
-               "threshold": "tree.threshold", "ops": "tree.ops", "min_size": "tree.min_size",
-               "use_sgs": "tree.use_sgs", "margin": "tree.margin", "add_margin": "tree.add_margin",
-               "merge_margin": "tree.merge_margin", "delete_margin": "tree.delete_margin",
-               "min_cut_step": "tree.min_cut_step", "split_pool": "tree.split_pool",
-               "foreground_gate": "tree.foreground_gate", "max_nodes": "budget.max_nodes", "max_edges": "budget.max_edges",
-               "deadline_ms": "budget.deadline_ms", "seed": "seed"}
-
 
 def parse_options(d: Any, prefix: str = "params.", model: type[_Strict] = OptionsIn) -> Any:
     """``d`` validated as ``model`` (OptionsIn for refine, ScoreOptionsIn for score)."""
@@ -191,7 +175,7 @@ class Blob:
             return self.encoding
         if self.encoding == "raw":
             return "raw"
-        return sniff(self.data)
+        return rio.sniff(self.data)
 
 
 def _npy_header(data: bytes, name: str) -> tuple[tuple[int, ...], np.dtype, int]:
@@ -249,9 +233,11 @@ def _raw_array(blob: Blob, name: str, max_pixels: int) -> np.ndarray:
     return np.frombuffer(body, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="), copy=True)
 
 
-# --------------------------------------------------------------------------- the decoded request
+# --------------------------------------------------------------------------- the typed requests
 @dataclass
 class DecodedRequest:
+    """A decoded, validated refine request."""
+
     request_id: str
     frame: Frame
     initial: np.ndarray  # uint16 H×W
@@ -261,12 +247,23 @@ class DecodedRequest:
     float_encoding: str = "png"
     notes: list[str] = field(default_factory=list)
 
-    def payload(self) -> dict[str, Any]:
-        return {"frame": self.frame, "initial": self.initial, "foreground": self.foreground, "params": self.params}
+    @property
+    def deadline_ms(self) -> Optional[float]:
+        return self.params.deadline_ms
+
+    def job(self) -> RefineJob:
+        return RefineJob(frame=self.frame, initial=self.initial, foreground=self.foreground, params=self.params,
+                         request_id=self.request_id)
+
+    def arrays(self, result: RefineResult) -> dict[str, Encoded]:
+        """The reply's images: the requested outputs. CPU-bound."""
+        return encode_outputs(result, self.outputs, self.float_encoding)
 
 
 @dataclass
 class DecodedScoreRequest:
+    """A decoded, validated score request."""
+
     request_id: str
     frame: Frame
     labels: np.ndarray  # uint16 H×W
@@ -275,9 +272,69 @@ class DecodedScoreRequest:
     deadline_ms: Optional[float]
     notes: list[str] = field(default_factory=list)
 
-    def payload(self) -> dict[str, Any]:
-        return {"kind": "score", "frame": self.frame, "labels": self.labels, "foreground": self.foreground,
-                "min_size": self.min_size}
+    def job(self) -> ScoreJob:
+        return ScoreJob(frame=self.frame, labels=self.labels, foreground=self.foreground, min_size=self.min_size,
+                        request_id=self.request_id)
+
+    def arrays(self, result: ScoreResult) -> dict[str, Encoded]:
+        """The reply's images: ``missed_labels``. CPU-bound."""
+        return {"missed_labels": encode_missed(result, self)}
+
+
+Decoded = Union[DecodedRequest, DecodedScoreRequest]
+
+
+# --------------------------------------------------------------------------- the operations
+@dataclass(frozen=True)
+class Operation:
+    """What sets one operation apart, as data; decoding, the pool, the worker and the replies are shared.
+
+    ``build(rid, frame, labels, foreground, options, settings)`` makes the typed request from the parts
+    every operation decodes alike; ``param_path`` maps an engine field (``params.X``) to its request path.
+    """
+
+    name: str  # refine | score
+    labels_field: str  # the image part with the labels: initial | labels
+    image_fields: tuple[str, ...]
+    options_model: type
+    deadline_field: str  # the request field of the deadline (for the clamping note)
+    replies: tuple[str, ...]  # REST response types (json | protobuf | png)
+    build: Callable[..., Any]
+    param_path: dict[str, str]
+
+
+def _refine_request(rid: str, frame: Frame, labels: np.ndarray, fg: Optional[np.ndarray], opt: OptionsIn,
+                    s: Settings) -> DecodedRequest:
+    params, notes = _params(opt, s)
+    outputs = tuple(dict.fromkeys(opt.outputs)) if opt.outputs else DEFAULT_OUTPUTS
+    return DecodedRequest(request_id=rid, frame=frame, initial=labels, foreground=fg, params=params,
+                          outputs=outputs, float_encoding=opt.float_encoding, notes=notes)
+
+
+def _score_request(rid: str, frame: Frame, labels: np.ndarray, fg: Optional[np.ndarray], opt: ScoreOptionsIn,
+                   s: Settings) -> DecodedScoreRequest:
+    if opt.min_size is not None:
+        RefineParams(min_size=opt.min_size)  # the engine's own range check
+    return DecodedScoreRequest(request_id=rid, frame=frame, labels=labels, foreground=fg, min_size=opt.min_size,
+                               deadline_ms=opt.deadline_ms)
+
+
+# RefineParams field → its path in a request (tree.margin, budget.max_nodes, seed): the engine names params.margin
+_PARAM_PATH = {s.name: s.name if s.wire == "top" else f"{s.wire}.{s.name}" for s in param_specs() if s.wire}
+
+REFINE = Operation("refine", "initial", IMAGE_FIELDS, OptionsIn, "budget.deadline_ms", ("json", "protobuf", "png"),
+                   _refine_request, _PARAM_PATH)
+SCORE = Operation("score", "labels", SCORE_IMAGE_FIELDS, ScoreOptionsIn, "deadline_ms", ("json", "protobuf"),
+                  _score_request, {})
+
+
+def operation_of(x: Any) -> Operation:
+    """The operation of validated options or of a typed request."""
+    if isinstance(x, (DecodedScoreRequest, ScoreOptionsIn)):
+        return SCORE
+    if isinstance(x, (DecodedRequest, OptionsIn)):
+        return REFINE
+    raise TypeError(f"not an operation's options or request: {type(x).__name__}")
 
 
 def new_request_id(given: Optional[str] = None, name: str = "request_id") -> str:
@@ -288,44 +345,21 @@ def new_request_id(given: Optional[str] = None, name: str = "request_id") -> str
     return given
 
 
-def decode_request(blobs: dict[str, Blob], options: OptionsIn, settings: Settings, *, prefix: str = "params.",
-                   request_id: Optional[str] = None) -> DecodedRequest:
-    """Validate and decode a request; raises :class:`InvalidRequest` naming the field. CPU-bound: run in a thread."""
+def decode_request(blobs: dict[str, Blob], options: Any, settings: Settings, *, prefix: str = "params.",
+                   request_id: Optional[str] = None) -> Decoded:
+    """Validate and decode a request of the operation ``options`` belong to (``OptionsIn`` → refine,
+    ``ScoreOptionsIn`` → score); raises :class:`InvalidRequest` naming the field. CPU-bound: run in a thread."""
+    op = operation_of(options)
     try:
-        return _decode(blobs, options, settings, prefix, request_id)
+        rid = new_request_id(request_id or options.request_id, "request_id" if request_id else prefix + "request_id")
+        frame, labels, fg = _decode_frame(blobs, options, settings, op.labels_field)
+        return op.build(rid, frame, labels, fg, options, settings)
     except InputError as e:
         field = e.field
         if field.startswith("params."):
-            field = prefix + _PARAM_PATH.get(field[len("params."):], field[len("params."):])
+            name = field[len("params."):]
+            field = prefix + op.param_path.get(name, name)
         raise InvalidRequest(field, e.message) from None
-
-
-def decode_score_request(blobs: dict[str, Blob], options: ScoreOptionsIn, settings: Settings, *,
-                         prefix: str = "params.", request_id: Optional[str] = None) -> DecodedScoreRequest:
-    """Validate and decode a score request (``labels`` instead of ``initial``); raises :class:`InvalidRequest`."""
-    try:
-        rid = new_request_id(request_id or options.request_id,
-                             "request_id" if request_id else prefix + "request_id")
-        frame, labels, fg = _decode_frame(blobs, options, settings, "labels")
-        if options.min_size is not None:
-            RefineParams(min_size=options.min_size)  # the engine's own range check
-        return DecodedScoreRequest(request_id=rid, frame=frame, labels=labels, foreground=fg,
-                                   min_size=options.min_size, deadline_ms=options.deadline_ms)
-    except InputError as e:
-        field = e.field
-        if field.startswith("params."):
-            field = prefix + field[len("params."):]
-        raise InvalidRequest(field, e.message) from None
-
-
-def _decode(blobs: dict[str, Blob], opt: OptionsIn, s: Settings, prefix: str, request_id: Optional[str]
-            ) -> DecodedRequest:
-    rid = new_request_id(request_id or opt.request_id, "request_id" if request_id else prefix + "request_id")
-    frame, initial, fg = _decode_frame(blobs, opt, s, "initial")
-    params, notes = _params(opt, s)
-    outputs = tuple(dict.fromkeys(opt.outputs)) if opt.outputs else DEFAULT_OUTPUTS
-    return DecodedRequest(request_id=rid, frame=frame, initial=initial, foreground=fg, params=params,
-                          outputs=outputs, float_encoding=opt.float_encoding, notes=notes)
 
 
 def _decode_frame(blobs: dict[str, Blob], opt: Any, s: Settings, labels_name: str
@@ -482,37 +516,39 @@ def encode_outputs(result: RefineResult, outputs: tuple[str, ...], float_encodin
     return out
 
 
-def _plain(x: Any) -> Any:
+def plain(x: Any) -> Any:
     """numpy scalars (and containers of them) → Python numbers, for JSON and protobuf."""
     if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
+        return {k: plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
+        return [plain(v) for v in x]
     if isinstance(x, np.generic):
         return x.item()
     return x
 
 
-def summary(result: RefineResult, req: DecodedRequest, extra_timings: dict[str, float]) -> dict[str, Any]:
-    """The non-array part of a response, JSON-ready."""
-    s = _plain(result.summary())
+def timings(result: Union[RefineResult, ScoreResult], extra_timings: dict[str, float]) -> dict[str, float]:
+    """The reply's timings: the engine's (its own total survives as ``engine``) and the service's
+    (``total`` is the service's end-to-end time)."""
     engine = {k: float(v) for k, v in result.timings.items()}
-    # the engine's own total survives as "engine"; "total" is the service's end-to-end time
-    s["timings"] = {**engine, "engine": engine.get("total", 0.0), **extra_timings}
-    s["notes"] = list(req.notes) + list(result.notes)
-    s["request_id"] = req.request_id
-    s["height"], s["width"] = int(result.labels.shape[0]), int(result.labels.shape[1])
-    return s
+    return {**engine, "engine": engine.get("total", 0.0), **extra_timings}
 
 
-def score_summary(result: ScoreResult, req: DecodedScoreRequest, extra_timings: dict[str, float]) -> dict[str, Any]:
-    """The non-array part of a score response, JSON-ready."""
-    s = _plain(result.summary())
-    engine = {k: float(v) for k, v in result.timings.items()}
-    s["timings"] = {**engine, "engine": engine.get("total", 0.0), **extra_timings}
+def summary(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float]) -> dict[str, Any]:
+    """The non-array part of a response (refine or score), JSON-ready."""
+    s = plain(result.summary())
+    s["timings"] = timings(result, extra_timings)
     s["notes"] = list(req.notes) + list(result.notes)
     s["request_id"] = req.request_id
     s["height"], s["width"] = req.frame.height, req.frame.width
+    return s
+
+
+def reply_json(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float]
+               ) -> dict[str, Any]:
+    """A whole JSON response: :func:`summary` and the request's images (base64). CPU-bound."""
+    s = summary(result, req, extra_timings)
+    s.update({k: v.to_json() for k, v in req.arrays(result).items()})
     return s
 
 

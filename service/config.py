@@ -16,13 +16,18 @@ Limits policy (documented in the README's API section):
 
 from __future__ import annotations
 
+import json
+import logging
 import os
+from dataclasses import dataclass
 from typing import Literal, Optional
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_ENGINE = "rice_engine.refiner:Refiner"
+
+log = logging.getLogger("rice.config")
 
 
 class Settings(BaseSettings):
@@ -108,8 +113,7 @@ class Settings(BaseSettings):
         if self.devices == "cpu":
             return ["cpu"]
         if self.devices == "auto":
-            n = detect_cuda_devices()
-            return [f"cuda:{i}" for i in range(n)] or ["cpu"]
+            return auto_devices()
         return [d.strip() for d in self.devices.split(",")]
 
     def slots(self) -> list[str]:
@@ -127,8 +131,40 @@ class Settings(BaseSettings):
         return min(n_slots, self.ready_min_workers) if self.ready_min_workers else n_slots
 
 
-def detect_cuda_devices(timeout_s: float = 60.0) -> int:
-    """Number of CUDA devices torch can use, asked of a short subprocess.
+@dataclass(frozen=True)
+class CudaProbe:
+    """What the GPU probe found: ``count`` usable CUDA devices and, when there are none, ``reason``."""
+
+    count: int
+    reason: str = ""
+    torch: Optional[str] = None  # torch.__version__
+    cuda: Optional[str] = None  # torch.version.cuda (None: a CPU-only build)
+    names: tuple[str, ...] = ()
+    failed: bool = False  # the probe itself went wrong (timeout, crash, torch not importable)
+
+
+# run in a subprocess: everything the API process needs to say why there is no GPU
+_PROBE = r"""
+import json, warnings
+out = {}
+try:
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        import torch
+        out["torch"] = torch.__version__
+        out["cuda"] = torch.version.cuda
+        out["available"] = bool(torch.cuda.is_available())
+        out["count"] = torch.cuda.device_count() if out["available"] else 0
+        out["names"] = [torch.cuda.get_device_name(i) for i in range(out["count"])]
+    out["warnings"] = [str(x.message).strip().splitlines()[0] for x in w if "cuda" in str(x.message).lower()]
+except Exception as e:  # noqa: BLE001
+    out["error"] = f"{type(e).__name__}: {e}"
+print(json.dumps(out))
+"""
+
+
+def probe_cuda(timeout_s: float = 60.0) -> CudaProbe:
+    """The CUDA devices torch can use, asked of a short subprocess, with the reason when none.
 
     The API process never imports torch; a probe keeps it light and also sees
     a CPU-only torch build as zero devices.
@@ -136,11 +172,67 @@ def detect_cuda_devices(timeout_s: float = 60.0) -> int:
     import subprocess
     import sys
 
-    if os.environ.get("CUDA_VISIBLE_DEVICES", None) in ("", "-1"):
-        return 0
+    cvd = os.environ.get("CUDA_VISIBLE_DEVICES", None)
+    if cvd in ("", "-1"):
+        return CudaProbe(0, f"CUDA_VISIBLE_DEVICES={cvd!r} hides every GPU")
     try:
-        out = subprocess.run([sys.executable, "-c", "import torch; print(torch.cuda.device_count())"],
-                             capture_output=True, text=True, timeout=timeout_s)
-        return int(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else 0
-    except (OSError, ValueError, IndexError, subprocess.TimeoutExpired):
-        return 0
+        out = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return CudaProbe(0, f"the GPU probe (import torch; torch.cuda.device_count()) took over {timeout_s:g} s",
+                         failed=True)
+    except OSError as e:
+        return CudaProbe(0, f"the GPU probe could not start: {e}", failed=True)
+    try:
+        info = json.loads(out.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        tail = (out.stderr or "").strip().splitlines()[-1:] or [f"exit code {out.returncode}"]
+        return CudaProbe(0, f"the GPU probe failed: {tail[0]}", failed=True)
+    if "error" in info:
+        return CudaProbe(0, f"torch cannot be imported ({info['error']})", failed=True)
+    ver, cuda = info.get("torch"), info.get("cuda")
+    n = int(info.get("count") or 0)
+    names = tuple(info.get("names") or ())
+    if n:
+        return CudaProbe(n, "", ver, cuda, names)
+    if not cuda:
+        why = f"torch {ver} is a CPU-only build (install the CUDA build of the same version for a GPU)"
+    else:
+        hint = "; ".join(info.get("warnings") or []) or "no GPU, no driver, or a driver too old for it"
+        why = (f"torch {ver} is built for CUDA {cuda} but sees no usable GPU ({hint}); CUDA {cuda.split('.')[0]} "
+               f"needs an NVIDIA driver >= {min_driver_for(cuda)}")
+    return CudaProbe(0, why, ver, cuda)
+
+
+def min_driver_for(cuda: str) -> str:
+    """The oldest Linux NVIDIA driver branch that runs CUDA ``cuda``'s major version (minor-version
+    compatibility, as NVIDIA's CUDA compatibility table gives it)."""
+    major = int(str(cuda).split(".")[0])
+    return {11: "450.80.02", 12: "525.60.13", 13: "580.65.06"}.get(major, f"the {major}.x release's")
+
+
+def auto_devices(probe: Optional[CudaProbe] = None) -> list[str]:
+    """``devices=auto``: every CUDA device torch can use, else the CPU, said in the log either way
+    (a warning with the reason when a GPU was expected but cannot be used)."""
+    p = probe if probe is not None else probe_cuda()
+    if p.count:
+        log.info("devices=auto: using %d CUDA device(s)", p.count,
+                 extra={"devices": [f"cuda:{i}" for i in range(p.count)], "gpus": list(p.names),
+                        "torch": p.torch, "torch_cuda": p.cuda})
+        return [f"cuda:{i}" for i in range(p.count)]
+    expected = p.failed or bool(p.cuda) or _nvidia_gpu_present()
+    msg = f"devices=auto: running on the CPU: {p.reason}"
+    if expected:
+        log.warning(msg, extra={"torch": p.torch, "torch_cuda": p.cuda, "reason": p.reason})
+    else:
+        log.info(msg, extra={"torch": p.torch, "torch_cuda": p.cuda, "reason": p.reason})
+    return ["cpu"]
+
+
+def _nvidia_gpu_present() -> bool:
+    """An NVIDIA kernel driver is loaded (a GPU the CPU fallback leaves idle)."""
+    return os.path.exists("/proc/driver/nvidia/version") or os.path.exists("/dev/nvidia0")
+
+
+def detect_cuda_devices(timeout_s: float = 60.0) -> int:
+    """Number of CUDA devices torch can use (see :func:`probe_cuda`)."""
+    return probe_cuda(timeout_s).count

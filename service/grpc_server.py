@@ -12,33 +12,31 @@ graph so far, flagged ``partial``, rather than failing.
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
 import time
-from typing import AsyncIterator, Optional
+from typing import Any, AsyncIterator, Callable, Optional
 
 import grpc
-from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
-from rice_client._proto.rice.v1 import refiner_pb2 as pb
-from rice_client._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
+from rice_client.proto import refiner_pb2 as pb
+from rice_client.proto import refiner_pb2_grpc as pb_grpc
 
-from .codecs import new_request_id
+from .codecs import REFINE, SCORE, Operation, new_request_id
 from .config import Settings
-from .core import RefineCore
+from .core import ApiKeyCheck, RefineCore
 from .errors import InvalidRequest, ServiceError
 from .logs import request_id_var
 from .metrics import ServiceMetrics
 from .pool import WorkerPool
-from .proto_codec import error_message, request_parts, response_message, score_request_parts, score_response_message
+from .proto_codec import RESPONSE, error_message, parse_request_bytes, request_parts, response_message
 
 log = logging.getLogger("rice.grpc")
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Refiner"].full_name  # rice.v1.Refiner
-REFINE = f"/{SERVICE_NAME}/Refine"
+REFINE_METHOD = f"/{SERVICE_NAME}/Refine"
 REFINE_STREAM = f"/{SERVICE_NAME}/RefineStream"
-SCORE = f"/{SERVICE_NAME}/Score"
+SCORE_METHOD = f"/{SERVICE_NAME}/Score"
 
 
 def _trailers(err: ServiceError) -> tuple[tuple[str, str], ...]:
@@ -58,35 +56,33 @@ class Undecodable:
 
     request_id = ""
 
-    def __init__(self, error: str, message: str = "rice.v1.RefineRequest"):
+    def __init__(self, error: InvalidRequest):
         self.error = error
-        self.message = message
 
 
-def parse_request(data: bytes):
-    """``RefineRequest.FromString`` that never raises (see :class:`Undecodable`)."""
-    try:
-        return pb.RefineRequest.FromString(data)
-    except (DecodeError, ValueError, RuntimeError) as e:
-        return Undecodable(str(e) or type(e).__name__)
+def _parser(op: Operation) -> Callable[[bytes], Any]:
+    """The deserializer of ``op``'s method: ``proto_codec.parse_request_bytes`` (the one parser of a
+    request body, REST's too), never raising (see :class:`Undecodable`)."""
+    def parse(data: bytes):
+        try:
+            return parse_request_bytes(data, op)
+        except InvalidRequest as e:
+            return Undecodable(e)
+    return parse
 
 
-def parse_score_request(data: bytes):
-    """``ScoreRequest.FromString`` that never raises (see :class:`Undecodable`)."""
-    try:
-        return pb.ScoreRequest.FromString(data)
-    except (DecodeError, ValueError, RuntimeError) as e:
-        return Undecodable(str(e) or type(e).__name__, "rice.v1.ScoreRequest")
+parse_request = _parser(REFINE)  # RefineRequest.FromString that never raises
 
 
 def add_servicer(servicer: "RefinerServicer", server: grpc.aio.Server) -> None:
-    """Like the generated ``add_RefinerServicer_to_server``, with :func:`parse_request` as deserializer."""
-    kw = {"request_deserializer": parse_request, "response_serializer": pb.RefineResponse.SerializeToString}
-    handlers = {"Refine": grpc.unary_unary_rpc_method_handler(servicer.Refine, **kw),
-                "RefineStream": grpc.stream_stream_rpc_method_handler(servicer.RefineStream, **kw),
-                "Score": grpc.unary_unary_rpc_method_handler(
-                    servicer.Score, request_deserializer=parse_score_request,
-                    response_serializer=pb.ScoreResponse.SerializeToString)}
+    """Like the generated ``add_RefinerServicer_to_server``, with :func:`_parser` deserializers."""
+    def kw(op: Operation) -> dict[str, Any]:
+        return {"request_deserializer": _parser(op),
+                "response_serializer": RESPONSE[op.name].SerializeToString}
+
+    handlers = {"Refine": grpc.unary_unary_rpc_method_handler(servicer.Refine, **kw(REFINE)),
+                "RefineStream": grpc.stream_stream_rpc_method_handler(servicer.RefineStream, **kw(REFINE)),
+                "Score": grpc.unary_unary_rpc_method_handler(servicer.Score, **kw(SCORE))}
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
     server.add_registered_method_handlers(SERVICE_NAME, handlers)
 
@@ -97,20 +93,22 @@ class RefinerServicer(pb_grpc.RefinerServicer):
         self.settings = settings
         self.metrics = metrics
 
-    async def _refine(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext,
-                      t0: float) -> pb.RefineResponse:
-        """One frame → response; raises ServiceError."""
+    async def _handle(self, request, context: grpc.aio.ServicerContext, t0: float):
+        """One RefineRequest or ScoreRequest → its response; raises ServiceError."""
         rid = self._check(request)
         blobs, options = request_parts(request)
         req = await self.core.decode(blobs, options, prefix="", request_id=rid)
-        result, timings = await self.core.run(req, context.time_remaining())
+        result, timings = await self.core.run(req, context.time_remaining(), started=t0)
         timings["total"] = time.perf_counter() - t0
-        return await asyncio.to_thread(response_message, result, req, timings)
+        t_enc = time.perf_counter()
+        msg = await asyncio.to_thread(response_message, result, req, timings)
+        self.core.reply_sent(req, timings, time.perf_counter() - t_enc)
+        return msg
 
     def _check(self, request) -> str:
         """Refuse an undecodable or oversized message; the request id (set as the log context's)."""
         if isinstance(request, Undecodable):
-            raise InvalidRequest("body", f"not a valid {request.message} protobuf message ({request.error})")
+            raise request.error
         size = request.ByteSize()
         if size > self.settings.max_payload_bytes:
             raise InvalidRequest("payload", f"message of {size} bytes over the server limit max_payload_bytes="
@@ -118,15 +116,6 @@ class RefinerServicer(pb_grpc.RefinerServicer):
         rid = new_request_id(request.request_id or None)
         request_id_var.set(rid)
         return rid
-
-    async def _score(self, request: pb.ScoreRequest, context: grpc.aio.ServicerContext,
-                     t0: float) -> pb.ScoreResponse:
-        rid = self._check(request)
-        blobs, options = score_request_parts(request)
-        req = await self.core.decode_score(blobs, options, prefix="", request_id=rid)
-        result, timings = await self.core.run_score(req, context.time_remaining())
-        timings["total"] = time.perf_counter() - t0
-        return await asyncio.to_thread(score_response_message, result, req, timings)
 
     def _observe(self, route: str, status: str, t0: float, rid: Optional[str]) -> None:
         dt = time.perf_counter() - t0
@@ -136,19 +125,19 @@ class RefinerServicer(pb_grpc.RefinerServicer):
                                         "request_id": rid})
 
     async def Refine(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext) -> pb.RefineResponse:
-        return await self._unary(REFINE, self._refine, request, context)
+        return await self._unary(REFINE_METHOD, request, context)
 
     async def Score(self, request: pb.ScoreRequest, context: grpc.aio.ServicerContext) -> pb.ScoreResponse:
         """SGS-Net's quality estimate of ``request.labels`` (see ``Refiner.assess``)."""
-        return await self._unary(SCORE, self._score, request, context)
+        return await self._unary(SCORE_METHOD, request, context)
 
-    async def _unary(self, route: str, handle, request, context: grpc.aio.ServicerContext):
+    async def _unary(self, route: str, request, context: grpc.aio.ServicerContext):
         t0 = time.perf_counter()
         token = request_id_var.set(request.request_id or None)
         err: Optional[ServiceError] = None
         status = "CANCELLED"
         try:
-            resp = await handle(request, context, t0)
+            resp = await self._handle(request, context, t0)
             status = "OK"
             return resp
         except ServiceError as e:
@@ -169,7 +158,7 @@ class RefinerServicer(pb_grpc.RefinerServicer):
         status = "CANCELLED"
         rid = request.request_id or None
         try:
-            resp = await self._refine(request, context, t0)
+            resp = await self._handle(request, context, t0)
             status = "OK"
             return resp
         except ServiceError as e:
@@ -221,18 +210,14 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
     """Requires ``x-api-key`` (or ``authorization: Bearer``) metadata on rice.v1 calls; constant-time compare."""
 
     def __init__(self, key: str, public_health: bool):
-        self.key = key.encode()
+        self.auth = ApiKeyCheck(key)
         self.public_health = public_health
 
     def _ok(self, details: grpc.HandlerCallDetails) -> bool:
         method = details.method or ""
         if self.public_health and (method.startswith("/grpc.health.") or method.startswith("/grpc.reflection.")):
             return True
-        md = dict(details.invocation_metadata or ())
-        given = md.get("x-api-key")
-        if given is None and str(md.get("authorization", ""))[:7].lower() == "bearer ":
-            given = md["authorization"][7:].strip()
-        return isinstance(given, str) and hmac.compare_digest(given.encode(), self.key)
+        return self.auth.allows(dict(details.invocation_metadata or ()).get)
 
     async def intercept_service(self, continuation, handler_call_details):
         handler = await continuation(handler_call_details)
@@ -261,7 +246,8 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
 class GrpcServer:
     """The grpc.aio server, its health servicer, and readiness updates from the pool."""
 
-    def __init__(self, settings: Settings, pool: WorkerPool, metrics: ServiceMetrics):
+    def __init__(self, settings: Settings, pool: WorkerPool, metrics: ServiceMetrics,
+                 core: Optional[RefineCore] = None):
         self.settings = settings
         self.pool = pool
         limit = 2 * settings.max_payload_bytes + (1 << 20)
@@ -273,7 +259,7 @@ class GrpcServer:
                         ("grpc.max_connection_age_grace_ms", int(settings.grpc_max_connection_age_grace_s * 1000))]
         interceptors = [ApiKeyInterceptor(settings.api_key, settings.public_probes)] if settings.api_key else []
         self.server = grpc.aio.server(options=options, interceptors=interceptors)
-        add_servicer(RefinerServicer(RefineCore(settings, pool, metrics), settings, metrics), self.server)
+        add_servicer(RefinerServicer(core or RefineCore(settings, pool, metrics), settings, metrics), self.server)
         self.health = health.aio.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)

@@ -58,6 +58,7 @@ EXPECTED = {
     "raise": {"engine-failed"},
     "oom": {"engine-out-of-memory"},
     "input": {"invalid-request"},
+    "illegal": {"engine-failed"},  # a sticky CUDA error: answered, then its worker is replaced
     "exit": {"worker-failed"},
     "sleep": {"partial"},  # sleeps past its deadline: the best graph so far, flagged partial
     "hang": {"deadline-exceeded"},  # ignores its deadline: answered at the deadline, worker replaced
@@ -234,7 +235,7 @@ class _Frame:
 
 def make_frames(spec: LoadSpec) -> list[_Frame]:
     """``spec.frames`` synthetic frames with object counts spread over ``spec.objects``, encoded once."""
-    from rice_engine import io as rio
+    from rice_engine import image_io as rio
 
     from .client import build_options, build_request, prepare_images
     from .testing import synthetic_frame
@@ -325,7 +326,7 @@ class _GrpcCaller:
     def __init__(self, target: str, api_key: Optional[str], timeout_s: float):
         import grpc
 
-        from rice_client._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
+        from rice_client.proto import refiner_pb2_grpc as pb_grpc
 
         self.grpc = grpc
         self.channel = grpc.insecure_channel(target, options=[("grpc.max_receive_message_length", 256 << 20),
@@ -338,7 +339,7 @@ class _GrpcCaller:
         self.channel.close()
 
     def __call__(self, fr: _Frame, rid: str, seed: int, deadline_ms: Optional[float], o: Outcome) -> None:
-        from rice_client._proto.rice.v1 import refiner_pb2 as pb
+        from rice_client.proto import refiner_pb2 as pb
 
         req = pb.RefineRequest()
         req.CopyFrom(fr.proto)
@@ -663,8 +664,8 @@ def register(subparsers) -> None:
     p.add_argument("--timeout-s", type=float, default=60.0, help="client timeout per request (default 60)")
     p.add_argument("--max-duration-s", type=float, default=300.0, help="stop sending after this (default 300)")
     p.add_argument("--faults", type=_faults, default={}, metavar="KIND:RATE,…",
-                   help="stub engine only: inject raise, oom, input, exit, sleep (past its deadline), hang, "
-                        "kill (its worker SIGKILLed mid-request)")
+                   help="stub engine only: inject raise, oom, input, illegal (a sticky CUDA error: its worker is "
+                        "replaced), exit, sleep (past its deadline), hang, kill (its worker SIGKILLed mid-request)")
     p.add_argument("--refusal-pause-max-s", type=float, default=0.5,
                    help="after a 429/503 a client waits its retry hint, at most this long (default 0.5; 0: no wait)")
     p.add_argument("--seed", type=int, default=0)
@@ -673,7 +674,9 @@ def register(subparsers) -> None:
     p.add_argument("--api-key", default=os.environ.get("RICE_API_KEY"), help="(env RICE_API_KEY)")
     p.add_argument("--start", action="store_true", help="start an in-process server on loopback for the run")
     p.add_argument("--engine", default="stub", help="with --start: stub | real | module:Class (default stub)")
-    p.add_argument("--workers", type=int, default=2, help="with --start: worker processes (default 2)")
+    p.add_argument("--workers", type=int, default=2, help="with --start: worker processes per device (default 2)")
+    p.add_argument("--devices", default="cpu", help="with --start: the server's devices: cpu (default), cuda:0, "
+                                                    "cuda:0,cuda:1, auto")
     p.add_argument("--queue-size", type=int, default=16, help="with --start: queue size (default 16)")
     p.add_argument("--stub-work-ms", type=float, default=20.0, help="with --start and the stub: ms per frame")
     p.add_argument("--soak", action="store_true", help="sample API and worker RSS; fail if memory keeps growing")
@@ -687,14 +690,15 @@ def register(subparsers) -> None:
     p.set_defaults(func=main)
 
 
-def start_server(engine: str, workers: int, queue_size: int, stub_work_ms: float, faults: bool):
+def start_server(engine: str, workers: int, queue_size: int, stub_work_ms: float, faults: bool,
+                 devices: str = "cpu"):
     """An in-process ThreadedServer on loopback (ephemeral ports), ready."""
     from .config import Settings
     from .logs import setup_logging
     from .server import ThreadedServer
 
     spec = {"stub": STUB_ENGINE, "real": REAL_ENGINE}.get(engine, engine)
-    kw: dict[str, Any] = dict(host="127.0.0.1", http_port=0, grpc_port=0, devices="cpu", workers_per_device=workers,
+    kw: dict[str, Any] = dict(host="127.0.0.1", http_port=0, grpc_port=0, devices=devices, workers_per_device=workers,
                               engine=spec, queue_size=queue_size, log_level="warning")
     if spec == STUB_ENGINE:
         kw["weights"] = f"work_ms={stub_work_ms:g}"
@@ -716,8 +720,9 @@ def main(args: argparse.Namespace) -> int:
     srv = None
     if args.start:
         srv = start_server(args.engine, args.workers, args.queue_size, args.stub_work_ms,
-                           bool(args.faults))
+                           bool(args.faults), args.devices)
         target = Target(srv.http_url, srv.grpc_target, api_pid=os.getpid(), pool=srv.server.pool)
+        engine_devices = sorted({str(w.get("engine_device")) for w in srv.server.pool.snapshot()["workers"]})
     else:
         target = Target(args.url, args.grpc, api_pid=args.api_pid)
     try:
@@ -729,6 +734,7 @@ def main(args: argparse.Namespace) -> int:
     report["command"] = "rice loadtest " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["loadtest"] else sys.argv[1:])
     if args.start:
         report["server"] = {"started": "in-process", "engine": args.engine, "workers": args.workers,
+                            "devices": args.devices, "engine_devices": engine_devices,
                             "queue_size": args.queue_size, "stub_work_ms": args.stub_work_ms}
     print(format_report(report))
     if args.json:

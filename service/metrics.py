@@ -12,29 +12,27 @@ plus the API process's ``process_*`` (resident memory, CPU, open fds).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable, Iterable
+from typing import Any, Callable, Iterable
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, ProcessCollector, disable_created_metrics
 from prometheus_client.core import GaugeMetricFamily
-
-if TYPE_CHECKING:
-    from .pool import WorkerPool
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 20, 40, 80)
 SIZE_BUCKETS = (1, 5, 10, 25, 50, 100, 200, 350, 500, 1000, 2000, 5000, 10000)
 
 
-class _PoolCollector:
-    """Gauges read from the pool at scrape time."""
+class PoolCollector:
+    """The pool's gauges, read from its snapshot at scrape time.
 
-    def __init__(self, pool_getter: Callable[[], "WorkerPool | None"]):
-        self.pool_getter = pool_getter
+    The pool registers one with the metrics' registry (``metrics.registry.register(PoolCollector(
+    pool.snapshot))``); this module knows the snapshot's keys, not the pool.
+    """
+
+    def __init__(self, snapshot: Callable[[], dict[str, Any]]):
+        self.snapshot = snapshot
 
     def collect(self) -> Iterable[GaugeMetricFamily]:
-        pool = self.pool_getter()
-        if pool is None:
-            return
-        snap = pool.snapshot()
+        snap = self.snapshot()
         g = GaugeMetricFamily("rice_queue_depth", "requests waiting for a worker")
         g.add_metric([], snap["queue_depth"])
         yield g
@@ -66,8 +64,7 @@ class _PoolCollector:
 class ServiceMetrics:
     def __init__(self) -> None:
         disable_created_metrics()  # no *_created series: they double the output and nobody graphs them
-        r = self.registry = CollectorRegistry()
-        self.pool: "WorkerPool | None" = None
+        r = self.registry = CollectorRegistry()  # the pool adds its gauges as a PoolCollector
         self.requests = Counter("rice_requests_total", "requests answered, by API, route and status",
                                 ["api", "route", "status"], registry=r)
         self.latency = Histogram("rice_request_latency_seconds", "request latency from arrival to answer",
@@ -93,7 +90,6 @@ class ServiceMetrics:
                                      buckets=SIZE_BUCKETS, registry=r)
         self.objects_out = Histogram("rice_objects_out", "objects in the refined segmentation",
                                      buckets=SIZE_BUCKETS, registry=r)
-        r.register(_PoolCollector(lambda: self.pool))
         ProcessCollector(registry=r)  # the API process's own process_resident_memory_bytes, cpu, fds
 
     def observe_result(self, result) -> None:

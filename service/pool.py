@@ -52,7 +52,9 @@ from rice_engine.types import RefineResult, ScoreResult
 from .config import Settings
 from .errors import (DeadlineExceeded, Draining, EngineFailed, EngineOutOfMemory, InvalidRequest, NoHealthyWorker,
                      Overloaded, ServiceError, WorkerFailed)
-from .metrics import ServiceMetrics
+from .jobs import Job, RefineJob, as_job
+from .metrics import PoolCollector, ServiceMetrics
+from .reply_budget import ReplyBudget
 from .transport import recv_msg, send_msg
 from .worker import worker_main
 
@@ -70,13 +72,14 @@ class PoolResult:
     run_s: float
     slot: int
     attempts: int
+    back_s: float = 0.0  # the engine's return in the worker → the result in this process (pickle, pipe)
 
 
 @dataclass(eq=False)
 class _Job:
     id: int
     request_id: str
-    payload: dict[str, Any]
+    work: Job  # what the worker runs (RefineJob | ScoreJob)
     deadline: float  # loop time
     timeout_s: float
     future: asyncio.Future
@@ -112,7 +115,7 @@ class WorkerPool:
                  on_change: Optional[Callable[[], None]] = None, slots: Optional[list[str]] = None):
         self.settings = settings
         self.metrics = metrics or ServiceMetrics()
-        self.metrics.pool = self
+        self.metrics.registry.register(PoolCollector(self.snapshot))  # the gauges, read at scrape time
         self.on_change = on_change
         self._slots = slots if slots is not None else settings.slots()
         self._ctx = mp.get_context("spawn")
@@ -127,6 +130,7 @@ class WorkerPool:
         self._loop: Optional[asyncio.AbstractEventLoop] = None
         self._monitor_task: Optional[asyncio.Task] = None
         self._run_ewma = 0.0
+        self.reply_budget = ReplyBudget()  # the front ends observe each reply; _dispatch reserves it
         self._last_ready: tuple = (False, 0, False)
         self.counters = collections.Counter()  # accepted, answered, ok, partial, errors by kind, ...
 
@@ -288,24 +292,19 @@ class WorkerPool:
         return round(max(self.settings.retry_after_s, min(est, 60.0)), 1)
 
     # ------------------------------------------------------------------ requests
-    async def refine(self, payload: dict[str, Any], *, timeout_s: float, request_id: str = "") -> PoolResult:
-        """Run one request (``payload``: frame, initial, foreground, params) within ``timeout_s``.
+    async def run(self, job: Job, *, timeout_s: float, request_id: str = "",
+                  left_s: Optional[float] = None) -> PoolResult:
+        """Run one typed job (:class:`~service.jobs.RefineJob` or :class:`~service.jobs.ScoreJob`) within
+        ``timeout_s`` (``left_s``: what is left of it now, when the front end already spent some; default
+        all). Every kind shares the queue, admission control, deadline and retries; a refine job's engine
+        is told the time left.
 
         Raises a :class:`ServiceError` subclass; cancelling the awaiting task cancels the request.
         """
-        return await self._submit(payload, timeout_s, request_id)
-
-    async def score(self, payload: dict[str, Any], *, timeout_s: float, request_id: str = "") -> PoolResult:
-        """Score one segmentation (``payload``: kind="score", frame, labels, foreground, min_size): the
-        worker calls ``engine.assess``. Same queue, admission control, deadline and retries as refine."""
-        if payload.get("kind") != "score":
-            raise ValueError("a score payload needs kind='score'")
-        return await self._submit(payload, timeout_s, request_id)
-
-    async def _submit(self, payload: dict[str, Any], timeout_s: float, request_id: str) -> PoolResult:
         self.admit()
         now = self._now()
-        job = _Job(id=next(self._ids), request_id=request_id, payload=payload, deadline=now + timeout_s,
+        left = timeout_s if left_s is None else min(timeout_s, left_s)
+        job = _Job(id=next(self._ids), request_id=request_id, work=as_job(job), deadline=now + left,
                    timeout_s=timeout_s, future=self._loop.create_future(), enqueued=now)
         self.counters["accepted"] += 1
         self._queue.append(job)
@@ -316,6 +315,9 @@ class WorkerPool:
         except asyncio.CancelledError:
             self._cancel(job)
             raise
+
+    # the plain-dict form of :meth:`run` (``payload``: frame, initial, foreground, params)
+    refine = run
 
     def admit(self) -> None:
         """Raise Draining / NoHealthyWorker / Overloaded if a request arriving now would be refused.
@@ -383,17 +385,19 @@ class WorkerPool:
                 continue
             preferred = [w for w in idle if w.slot not in job.avoid] or idle
             w = min(preferred, key=lambda x: x.last_used)
-            margin = min(0.25, max(0.02, 0.05 * remaining))
-            payload = {**job.payload, "request_id": job.request_id}
-            if "params" in payload:  # refine: the engine is told the time left (score runs one fixed pass)
-                payload["params"] = dataclasses.replace(payload["params"],
-                                                        deadline_ms=max(1.0, (remaining - margin) * 1000.0))
+            work = dataclasses.replace(job.work, request_id=job.request_id)
+            if isinstance(work, RefineJob):  # the engine is told the time left (score runs one fixed pass)
+                # keep what the reply will need (transfer back, encoding, sending: learned from recent
+                # requests) out of the search; the worker turns the absolute time into the engine's
+                # deadline when the engine starts, so the transfer to the worker is counted too
+                reserve = self.reply_budget.reserve(work.pixels(), remaining)
+                work = work.with_deadline(remaining - reserve, job.deadline - reserve)
             job.dispatched = now
             job.attempts += 1
             w.job, w.state, w.last_used = job, "busy", now
             if job.attempts == 1:
                 self.metrics.queue_wait.observe(now - job.enqueued)
-            w.out_q.put(("job", job.id, payload))
+            w.out_q.put(("job", job.id, work))
 
     def _queued_too_long(self, job: _Job, now: float) -> DeadlineExceeded:
         return DeadlineExceeded(f"deadline of {job.timeout_s * 1000:.0f} ms passed after {(now - job.enqueued) * 1000:.0f}"
@@ -464,7 +468,8 @@ class WorkerPool:
                 w.state = "ready"
                 w.ready_since = now
             log.info("worker ready", extra={"slot": w.slot, "pid": w.pid, "load_s": round(msg[1]["load_s"], 3),
-                                            "engine_device": msg[1].get("device"), "version": msg[1].get("version")})
+                                            "engine_device": msg[1].get("device"), "version": msg[1].get("version"),
+                                            "warm_up_s": round(float(msg[1].get("warm_up_s") or 0.0), 3)})
             self._dispatch()
             self._notify()
         elif kind == "load_failed":
@@ -496,8 +501,10 @@ class WorkerPool:
                 partial = bool(getattr(res, "partial", False))
                 self.counters["answered"] += 1
                 self.counters["partial" if partial else "ok"] += 1
+                sent = info.get("sent_at")  # the worker's time.monotonic(), the same clock as the loop's
+                back_s = max(0.0, time.monotonic() - float(sent)) if sent is not None else 0.0
                 job.future.set_result(PoolResult(result=res, queue_wait_s=job.dispatched - job.enqueued,
-                                                 run_s=run_s, slot=w.slot, attempts=job.attempts))
+                                                 run_s=run_s, slot=w.slot, attempts=job.attempts, back_s=back_s))
         else:
             k = info.get("kind")
             if k == "input":
@@ -508,6 +515,16 @@ class WorkerPool:
                                                   retry_after_s=self.retry_hint()), "oom")
             elif k == "cancelled":
                 pass
+            elif k == "fatal":
+                # a sticky CUDA error (illegal address, device-side assert): this worker's context is
+                # corrupt and would fail every later request. Not retried (the input may be what
+                # trips it); the worker is taken out of rotation now and replaced (it exits itself too).
+                log.error("sticky accelerator error: replacing the worker",
+                          extra={"request_id": job.request_id, "slot": w.slot, "device": w.device,
+                                 "error": info.get("message"), "traceback": info.get("traceback")})
+                self._fail(job, EngineFailed(f"the engine on {w.device} hit an unrecoverable device error "
+                                             f"({info.get('message')}); its worker is being replaced"), "engine")
+                self._replace(w, "cuda_error")
             else:
                 log.error("engine failed", extra={"request_id": job.request_id, "slot": w.slot,
                                                   "error": info.get("message"), "traceback": info.get("traceback")})
@@ -569,6 +586,17 @@ class WorkerPool:
             self._fail(job, WorkerFailed(f"the worker refining this request died ({why}) and so did the retry; "
                                          "the request was not completed", retry_after_s=self.retry_hint()),
                        "worker_failed")
+
+    def _replace(self, w: _Worker, reason: str) -> None:
+        """Take ``w`` out of rotation at once and kill it; ``_on_exit`` plans its restart (``reason``
+        labels ``rice_worker_restarts_total``)."""
+        w.state = "stalled"
+        w.exit_reason = reason
+        self._notify()
+        try:
+            os.kill(w.pid, signal.SIGKILL)
+        except (ProcessLookupError, TypeError):
+            pass
 
     def _stall(self, w: _Worker, reason: str, detail: str) -> None:
         log.error("worker stalled: marking it not ready and replacing it",

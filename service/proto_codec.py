@@ -2,40 +2,37 @@
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any, Optional, Union
 
 from google.protobuf.message import DecodeError
-from rice_client._proto.rice.v1 import refiner_pb2 as pb
+from rice_client.proto import refiner_pb2 as pb
 
-from rice_engine.types import RefineResult, ScoreResult
+from rice_engine.types import RefineResult, ScoreResult, param_specs
 
-from .codecs import (Blob, DecodedRequest, DecodedScoreRequest, Encoded, OptionsIn, ScoreOptionsIn, encode_missed,
-                     encode_outputs, parse_options, score_summary, summary)
+from .codecs import (REFINE, SCORE, Blob, Decoded, Encoded, Operation, operation_of, parse_options, plain,
+                     timings)
 from .errors import InvalidRequest, ServiceError
 
 _ENC = {pb.Image.PNG: "png", pb.Image.JPEG: "jpeg", pb.Image.RAW: "raw", pb.Image.ENCODING_UNSPECIFIED: None}
 _DT = {pb.Image.UINT8: "uint8", pb.Image.UINT16: "uint16", pb.Image.FLOAT32: "float32"}
 _DT_BACK = {v: k for k, v in _DT.items()}
-_TREE = ("iterations", "branch", "perturbations", "threshold", "min_size", "use_sgs", "margin", "add_margin",
-         "merge_margin", "delete_margin", "min_cut_step", "split_pool", "foreground_gate")
-_BUDGET = ("max_nodes", "max_edges", "deadline_ms")
+# the scalar fields of TreeParams / Budget, from RefineParams's schema (ops, a repeated field, is read apart);
+# tests/test_param_schema.py holds the proto to the same list
+_TREE = tuple(s.name for s in param_specs() if s.wire == "tree" and s.kind != "ops")
+_BUDGET = tuple(s.name for s in param_specs() if s.wire == "budget")
+# an operation's request and response messages
+REQUEST = {REFINE.name: pb.RefineRequest, SCORE.name: pb.ScoreRequest}
+RESPONSE = {REFINE.name: pb.RefineResponse, SCORE.name: pb.ScoreResponse}
 
 
-def parse_request_bytes(body: bytes) -> pb.RefineRequest:
-    msg = pb.RefineRequest()
+def parse_request_bytes(body: bytes, op: Operation = REFINE) -> Any:
+    """``body`` parsed as ``op``'s request message (RefineRequest or ScoreRequest); raises InvalidRequest."""
+    msg = REQUEST[op.name]()
     try:
         msg.ParseFromString(body)
     except (DecodeError, ValueError, RuntimeError) as e:
-        raise InvalidRequest("body", f"not a valid rice.v1.RefineRequest protobuf message ({e})") from None
-    return msg
-
-
-def parse_score_request_bytes(body: bytes) -> pb.ScoreRequest:
-    msg = pb.ScoreRequest()
-    try:
-        msg.ParseFromString(body)
-    except (DecodeError, ValueError, RuntimeError) as e:
-        raise InvalidRequest("body", f"not a valid rice.v1.ScoreRequest protobuf message ({e})") from None
+        raise InvalidRequest("body", f"not a valid {msg.DESCRIPTOR.full_name} protobuf message "
+                                     f"({str(e) or type(e).__name__})") from None
     return msg
 
 
@@ -51,32 +48,8 @@ def _blobs(msg: Any, names: tuple[str, ...]) -> dict[str, Blob]:
     return blobs
 
 
-def _frame_options(msg: Any) -> dict[str, Any]:
+def _refine_options(msg: pb.RefineRequest) -> dict[str, Any]:
     d: dict[str, Any] = {}
-    if msg.request_id:
-        d["request_id"] = msg.request_id
-    if msg.HasField("intrinsics"):
-        i = msg.intrinsics
-        d["intrinsics"] = {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}
-    if msg.HasField("depth_scale"):
-        d["depth_scale"] = msg.depth_scale
-    return d
-
-
-def score_request_parts(msg: pb.ScoreRequest) -> tuple[dict[str, Blob], ScoreOptionsIn]:
-    """Split a ScoreRequest into image blobs and validated options (field names are proto paths)."""
-    blobs = _blobs(msg, ("rgb", "depth", "xyz", "labels", "foreground"))
-    d = _frame_options(msg)
-    for f in ("min_size", "deadline_ms"):
-        if msg.HasField(f):
-            d[f] = getattr(msg, f)
-    return blobs, parse_options(d, prefix="", model=ScoreOptionsIn)
-
-
-def request_parts(msg: pb.RefineRequest) -> tuple[dict[str, Blob], OptionsIn]:
-    """Split a RefineRequest into image blobs and validated options (field names are proto paths)."""
-    blobs = _blobs(msg, ("rgb", "depth", "xyz", "initial", "foreground"))
-    d = _frame_options(msg)
     tree = {f: getattr(msg.tree, f) for f in _TREE if msg.tree.HasField(f)}
     if msg.tree.ops:
         tree["ops"] = list(msg.tree.ops)
@@ -95,7 +68,31 @@ def request_parts(msg: pb.RefineRequest) -> tuple[dict[str, Blob], OptionsIn]:
     if fe not in (pb.Image.ENCODING_UNSPECIFIED, pb.Image.PNG, pb.Image.RAW):
         raise InvalidRequest("outputs.float_encoding", "use PNG or RAW")
     d["float_encoding"] = "raw" if fe == pb.Image.RAW else "png"
-    return blobs, parse_options(d, prefix="")
+    return d
+
+
+def _score_options(msg: pb.ScoreRequest) -> dict[str, Any]:
+    return {f: getattr(msg, f) for f in ("min_size", "deadline_ms") if msg.HasField(f)}
+
+
+_OPTIONS = {REFINE.name: _refine_options, SCORE.name: _score_options}
+
+
+def request_parts(msg: Any) -> tuple[dict[str, Blob], Any]:
+    """Split a RefineRequest or ScoreRequest into image blobs and the operation's validated options
+    (field names are proto paths)."""
+    op = REFINE if isinstance(msg, pb.RefineRequest) else SCORE
+    blobs = _blobs(msg, op.image_fields)
+    d: dict[str, Any] = {}
+    if msg.request_id:
+        d["request_id"] = msg.request_id
+    if msg.HasField("intrinsics"):
+        i = msg.intrinsics
+        d["intrinsics"] = {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}
+    if msg.HasField("depth_scale"):
+        d["depth_scale"] = msg.depth_scale
+    d.update(_OPTIONS[op.name](msg))
+    return blobs, parse_options(d, prefix="", model=op.options_model)
 
 
 def _image(e: Encoded) -> pb.Image:
@@ -104,40 +101,40 @@ def _image(e: Encoded) -> pb.Image:
     return pb.Image(encoding=pb.Image.PNG, data=e.data)
 
 
-def response_message(result: RefineResult, req: DecodedRequest, extra_timings: dict[str, float]) -> pb.RefineResponse:
-    """A RefineResponse with the requested outputs. CPU-bound (PNG encoding): run in a thread."""
-    enc = encode_outputs(result, req.outputs, req.float_encoding)
-    s = summary(result, req, extra_timings)
-    msg = pb.RefineResponse(request_id=s["request_id"], score=float(s["score"]), partial=bool(s["partial"]),
-                            notes=s["notes"], model_version=s["model_version"], width=s["width"],
-                            height=s["height"], num_objects=s["num_objects"])
-    for name, e in enc.items():
-        getattr(msg, name).CopyFrom(_image(e))
-    for o in s["objects"]:
-        msg.objects.add(id=int(o["id"]), area=int(o["area"]), bbox=[int(v) for v in o["bbox"]],
-                        confidence=float(o["confidence"]), op=str(o["op"]), uncertain=bool(o.get("uncertain", False)),
-                        doubts={str(k): float(v) for k, v in (o.get("doubts") or {}).items()})
-    for k, v in s["stats"].items():
+def _refine_fields(msg: pb.RefineResponse, result: RefineResult) -> None:
+    msg.partial = bool(result.partial)
+    msg.num_objects = len(result.objects)
+    for o in result.objects:
+        msg.objects.add(id=int(o.id), area=int(o.area), bbox=[int(v) for v in o.bbox], confidence=float(o.confidence),
+                        op=str(o.op), uncertain=bool(o.uncertain),
+                        doubts={str(k): float(v) for k, v in (o.doubts or {}).items()})
+    for k, v in plain(result.stats.to_dict()).items():
         setattr(msg.stats, k, v)
-    for k, v in s["timings"].items():
-        msg.timings[k] = float(v)
-    return msg
 
 
-def score_response_message(result: ScoreResult, req: DecodedScoreRequest,
-                           extra_timings: dict[str, float]) -> pb.ScoreResponse:
-    """A ScoreResponse. CPU-bound (PNG encoding): run in a thread."""
-    s = score_summary(result, req, extra_timings)
-    msg = pb.ScoreResponse(request_id=s["request_id"], score=float(s["score"]), notes=s["notes"],
-                           model_version=s["model_version"], width=s["width"], height=s["height"])
-    for o in s["objects"]:
-        obj = msg.objects.add(id=int(o["id"]), area=int(o["area"]), bbox=[int(v) for v in o["bbox"]])
-        if o["keep"] is not None:
-            obj.keep = float(o["keep"])
-    for m in s["missed"]:
-        msg.missed.add(id=int(m["id"]), area=int(m["area"]), bbox=[int(v) for v in m["bbox"]], keep=float(m["keep"]))
-    msg.missed_labels.CopyFrom(_image(encode_missed(result, req)))
-    for k, v in s["timings"].items():
+def _score_fields(msg: pb.ScoreResponse, result: ScoreResult) -> None:
+    for o in result.objects:
+        obj = msg.objects.add(id=int(o.id), area=int(o.area), bbox=[int(v) for v in o.bbox])
+        if o.keep is not None:
+            obj.keep = float(o.keep)
+    for m in result.missed:
+        msg.missed.add(id=int(m.id), area=int(m.area), bbox=[int(v) for v in m.bbox], keep=float(m.keep))
+
+
+_FIELDS = {REFINE.name: _refine_fields, SCORE.name: _score_fields}
+
+
+def response_message(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float]) -> Any:
+    """The operation's response message (RefineResponse or ScoreResponse), built from the typed result.
+    CPU-bound (PNG encoding): run in a thread."""
+    op = operation_of(req)
+    msg = RESPONSE[op.name](request_id=req.request_id, score=float(result.score),
+                            notes=list(req.notes) + list(result.notes), model_version=result.model_version,
+                            width=req.frame.width, height=req.frame.height)
+    _FIELDS[op.name](msg, result)
+    for name, e in req.arrays(result).items():
+        getattr(msg, name).CopyFrom(_image(e))
+    for k, v in timings(result, extra_timings).items():
         msg.timings[k] = float(v)
     return msg
 

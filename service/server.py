@@ -25,6 +25,7 @@ import uvicorn
 
 from .api import create_app
 from .config import Settings
+from .core import RefineCore
 from .grpc_server import GrpcServer
 from .metrics import ServiceMetrics
 from .pool import WorkerPool
@@ -61,8 +62,9 @@ class RiceServer:
         self.settings = settings
         self.metrics = ServiceMetrics()
         self.pool = WorkerPool(settings, self.metrics, on_change=self._pool_changed, slots=slots)
-        self.app = create_app(settings, self.pool, self.metrics)
-        self.grpc = GrpcServer(settings, self.pool, self.metrics)
+        self.core = RefineCore(settings, self.pool, self.metrics)  # the pipeline both front ends share
+        self.app = create_app(settings, self.pool, self.metrics, self.core)
+        self.grpc = GrpcServer(settings, self.pool, self.metrics, self.core)
         self.http_port: Optional[int] = None
         self.grpc_port: Optional[int] = None
         self._uvicorn: Optional[_Uvicorn] = None

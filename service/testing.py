@@ -9,7 +9,16 @@ when ``params.deadline_ms`` runs out.
 
 Its ``weights`` argument is a comma-separated ``key=value`` list:
 ``load_s`` (seconds to sleep in ``load``), ``work_ms`` (compute time per
-frame), ``fail_load`` (1: ``load`` raises).
+frame), ``fail_load`` (1: ``load`` raises), ``warmup_s`` (seconds the warm-up
+inference takes; the worker reports ready only after it), ``fail_warmup``
+(1: the warm-up raises a sticky CUDA error).
+
+The GPU side of the engine contract, without a GPU: ``StubRefiner.bind_device(device)``
+(the worker calls it before ``load``; the stub records the device, as the real engine
+calls ``torch.cuda.set_device``), ``warm_up()`` (one inference before ready) and
+``release_memory()`` (after an out-of-memory error; the stub records whether the
+failed request's buffers were already freed when it was called, as
+``torch.cuda.empty_cache`` can only return blocks no tensor holds).
 
 Faults are asked for per request through the seed (``fault_seed(kind, ms)``):
 
@@ -20,14 +29,19 @@ Faults are asked for per request through the seed (``fault_seed(kind, ms)``):
 - ``exit``   — the process dies (``os._exit``)
 - ``freeze`` — the process stops itself (SIGSTOP): no heartbeats
 - ``input``  — raise InputError naming ``initial``
+- ``illegal`` — work ``ms``, then raise torch's sticky CUDA error (``AcceleratorError``: illegal memory access)
+- ``assert`` — work ``ms``, then raise a device-side assert (the same type)
+- ``report`` — answer normally, with the stub's GPU-contract record in ``notes`` (JSON, see ``stub_report``)
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
-from typing import Callable, Optional
+import weakref
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -35,7 +49,8 @@ from rice_engine.types import (Frame, InputError, MissedRegion, ObjectInfo, Refi
                                ScoredObject, ScoreResult, TreeStats, relabel_sequential, validate_labels)
 
 FAULT_BASE = 10**12
-FAULTS = {"sleep": 1, "hang": 2, "raise": 3, "oom": 4, "exit": 5, "freeze": 6, "input": 7}
+FAULTS = {"sleep": 1, "hang": 2, "raise": 3, "oom": 4, "exit": 5, "freeze": 6, "input": 7, "illegal": 8,
+          "assert": 9, "report": 10}
 _KINDS = {v: k for k, v in FAULTS.items()}
 
 
@@ -46,6 +61,34 @@ def fault_seed(kind: str, ms: int = 0) -> int:
 
 class OutOfMemoryError(RuntimeError):
     """Named like ``torch.cuda.OutOfMemoryError`` (the pool recognises the name)."""
+
+
+class AcceleratorError(RuntimeError):
+    """Named like ``torch.AcceleratorError`` (a RuntimeError), which torch raises for CUDA errors."""
+
+
+# the messages torch gives for the two sticky CUDA errors a worker is most likely to meet
+ILLEGAL_ADDRESS = ("CUDA error: an illegal memory access was encountered\n"
+                   "CUDA kernel errors might be asynchronously reported at some other API call, so the stacktrace "
+                   "below might be incorrect.\nFor debugging consider passing CUDA_LAUNCH_BLOCKING=1")
+DEVICE_ASSERT = ("CUDA error: device-side assert triggered\n"
+                 "CUDA kernel errors might be asynchronously reported at some other API call, so the stacktrace "
+                 "below might be incorrect.\nFor debugging consider passing CUDA_LAUNCH_BLOCKING=1")
+
+
+class _DeviceBuffer:
+    """Stands for the tensors a failed request held (weak-referenced to see when they are freed)."""
+
+    def __init__(self, nbytes: int):
+        self.data = bytearray(nbytes)
+
+
+def stub_report(result: RefineResult) -> dict[str, Any]:
+    """The GPU-contract record a ``report`` request carries in its notes."""
+    for n in result.notes:
+        if n.startswith("stub-report "):
+            return json.loads(n[len("stub-report "):])
+    raise ValueError("not a report result")
 
 
 def _parse_weights(weights: Optional[str]) -> dict[str, float]:
@@ -60,10 +103,25 @@ def _parse_weights(weights: Optional[str]) -> dict[str, float]:
 class StubRefiner:
     """Relabels the initial segmentation (a seed-dependent permutation of ids 1..N)."""
 
-    def __init__(self, device: str, work_ms: float):
+    bound_device: Optional[str] = None  # set by bind_device (one engine per worker process)
+
+    def __init__(self, device: str, work_ms: float, opts: Optional[dict[str, float]] = None):
         self.device = device
         self.version = "stub-1"
         self.work_ms = work_ms
+        self.opts = opts or {}
+        self.warmed_up = False
+        self.warm_up_s = 0.0
+        self.refines = 0
+        self.bound_at_load = type(self).bound_device
+        self._held: list[weakref.ref] = []  # the last failed request's buffers
+        self.releases: list[dict[str, Any]] = []
+
+    @classmethod
+    def bind_device(cls, device: str) -> str:
+        """What the real engine does with ``torch.cuda.set_device(N)``: recorded, nothing else."""
+        cls.bound_device = device
+        return f"{device} (stub)"
 
     @classmethod
     def load(cls, weights: Optional[str] = None, device: str = "cpu") -> "StubRefiner":
@@ -71,26 +129,65 @@ class StubRefiner:
         if opts.get("fail_load"):
             raise RuntimeError("stub engine asked to fail while loading")
         time.sleep(opts.get("load_s", 0.0))
-        return cls("cpu" if device == "auto" else device, opts.get("work_ms", 0.0))
+        return cls("cpu" if device == "auto" else device, opts.get("work_ms", 0.0), opts)
+
+    def warm_up(self) -> None:
+        """One inference on a small frame, as the real engine's warm-up (``warmup_s`` long)."""
+        t = time.perf_counter()
+        if self.opts.get("fail_warmup"):
+            raise AcceleratorError(ILLEGAL_ADDRESS)
+        rgb, depth, initial, intr = synthetic_frame(24, 32, 2)
+        from rice_engine.types import Intrinsics
+
+        self.refine(Frame(rgb, depth=depth, intrinsics=Intrinsics(*intr)), initial)
+        time.sleep(self.opts.get("warmup_s", 0.0))
+        self.warmed_up = True
+        self.warm_up_s = time.perf_counter() - t
+
+    def release_memory(self) -> None:
+        """Called by the worker after an out-of-memory error: records whether the failed request's
+        buffers were already gone (the real engine empties torch's CUDA cache here)."""
+        alive = sum(1 for r in self._held if r() is not None)
+        self.releases.append({"held": len(self._held), "still_alive": alive})
+        self._held = []
+
+    def _report(self) -> dict[str, Any]:
+        return {"device": self.device, "bound_device": type(self).bound_device, "bound_at_load": self.bound_at_load,
+                "warmed_up": self.warmed_up, "warm_up_s": self.warm_up_s, "refines": self.refines,
+                "releases": self.releases, "pid": os.getpid()}
 
     def refine(self, frame: Frame, initial_labels: np.ndarray, foreground: Optional[np.ndarray] = None,
                params: RefineParams = RefineParams(), should_stop: Optional[Callable[[], bool]] = None) -> RefineResult:
         t0 = time.perf_counter()
+        self.refines += 1
         kind, ms = _KINDS.get(params.seed // FAULT_BASE, None), params.seed % FAULT_BASE
-        partial = self._work(self.work_ms if kind is None else (ms if kind == "sleep" else 0), params, should_stop)
+        work = self.work_ms if kind is None else (ms if kind in ("sleep", "illegal", "assert") else 0)
+        partial = self._work(work, params, should_stop)
         if kind == "hang":
             time.sleep(ms / 1000.0)
         elif kind == "raise":
             raise RuntimeError("stub engine asked to raise")
         elif kind == "oom":
-            raise OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB (stub)")
+            # the request's "tensors": referenced by this frame only, so they live as long as the
+            # exception's traceback does (as a torch OOM keeps the failed forward pass's tensors)
+            held = [_DeviceBuffer(1 << 20) for _ in range(4)]
+            self._held = [weakref.ref(b) for b in held]
+            raise OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB. GPU 0 has a total capacity "
+                                   "of 79.19 GiB of which 1.06 GiB is free (stub)")
+        elif kind == "illegal":
+            raise AcceleratorError(ILLEGAL_ADDRESS)
+        elif kind == "assert":
+            raise AcceleratorError(DEVICE_ASSERT)
         elif kind == "exit":
             os._exit(17)
         elif kind == "freeze":
             os.kill(os.getpid(), signal.SIGSTOP)
         elif kind == "input":
             raise InputError("initial", "stub engine refuses this label image")
-        return self._result(frame, initial_labels, params, partial, time.perf_counter() - t0)
+        res = self._result(frame, initial_labels, params, partial, time.perf_counter() - t0)
+        if kind == "report":
+            res.notes.append("stub-report " + json.dumps(self._report()))
+        return res
 
     def assess(self, frame: Frame, labels: np.ndarray, foreground: Optional[np.ndarray] = None,
                min_size: Optional[int] = None) -> ScoreResult:

@@ -1,8 +1,8 @@
 """The worker process: loads the engine once, then refines one job at a time.
 
 Threads inside a worker:
-- main: load the engine, then take jobs and run ``engine.refine`` (or ``engine.assess`` for
-  a job of kind ``score``);
+- main: load the engine, then take typed jobs (``service.jobs``) and run each: ``job.run(engine)``
+  is ``engine.refine`` for a :class:`RefineJob`, ``engine.assess`` for a :class:`ScoreJob`;
 - reader: receive messages from the API process (jobs, cancels, stop); an
   end-of-file (the API process is gone) ends the worker;
 - heartbeat: every ``heartbeat_interval_s`` report liveness, the job in hand
@@ -10,12 +10,25 @@ Threads inside a worker:
 
 Messages to the API process: ``("hb", info)``, ``("ready", info)``,
 ``("load_failed", info)``, ``("result", job_id, info)``,
-``("error", job_id, info)`` with ``info["kind"]`` in input | oom | engine.
-This module must stay light: no FastAPI or gRPC imports.
+``("error", job_id, info)`` with ``info["kind"]`` in input | oom | engine | fatal.
+
+Start-up, in this order: import the engine's module, bind the process to its device
+(``factory.bind_device(device)`` when the engine has one: the real engine calls
+``torch.cuda.set_device``, so every implicit-device call of this worker lands on its own GPU),
+``factory.load``, then one real inference (``engine.warm_up()`` when the engine has one: the
+cuDNN / cuBLAS set-up is paid here, not by the first request), and only then ``ready``.
+
+After an out-of-memory error the failed request's frames (and the tensors they hold) are
+released first and only then is the accelerator's cache emptied (``engine.release_memory()``).
+A *fatal* error is a sticky CUDA error (illegal memory access, device-side assert, ...): the
+CUDA context is unusable from then on, so the worker answers the request and exits, and the
+pool replaces it instead of keeping a worker that fails every later request.
+This module must stay light: no FastAPI or gRPC imports (nor torch: the engine brings it).
 """
 
 from __future__ import annotations
 
+import gc
 import importlib
 import inspect
 import logging
@@ -28,16 +41,54 @@ import traceback
 from multiprocessing.connection import Connection
 from typing import Any, Optional
 
+from .jobs import Job
 from .transport import recv_msg, send_msg
 
 log = logging.getLogger("rice.worker")
 
 
-def load_engine(spec: str, weights: Optional[str], device: str) -> Any:
-    """``module:attr`` → ``attr.load(weights=..., device=...)``."""
+FATAL_EXIT_CODE = 4  # a worker that hit a sticky accelerator error exits with this
+
+# Messages of CUDA errors after which the process's CUDA context is corrupt ("sticky": every
+# later call fails too). Out of memory is not one of them: it is recoverable.
+STICKY_CUDA_ERRORS = ("illegal memory access", "device-side assert", "unspecified launch failure",
+                      "illegal instruction", "misaligned address", "uncorrectable ecc error",
+                      "an illegal instruction", "hardware stack error", "cuda error: unknown error",
+                      "launch timed out", "cudaerrorillegaladdress", "cudaerrorassert")
+
+
+def engine_factory(spec: str) -> Any:
+    """``module:attr`` → the attribute (a class with ``load``)."""
     mod_name, _, attr = spec.partition(":")
-    factory = getattr(importlib.import_module(mod_name), attr)
+    return getattr(importlib.import_module(mod_name), attr)
+
+
+def load_engine(spec: str, weights: Optional[str], device: str) -> Any:
+    """``module:attr`` → ``attr.load(weights=..., device=...)``, after ``attr.bind_device(device)``
+    if the engine has one."""
+    factory = engine_factory(spec)
+    bind_device(factory, device)
     return factory.load(weights=weights, device=device)
+
+
+def bind_device(factory: Any, device: str) -> Optional[str]:
+    """Bind this process to ``device`` through the engine (``factory.bind_device``); returns what the
+    engine reports (None when it has no such hook)."""
+    bind = getattr(factory, "bind_device", None)
+    if bind is None:
+        return None
+    got = bind(device)
+    return None if got is None else str(got)
+
+
+def warm_up(engine: Any) -> float:
+    """One real inference before ``ready`` (``engine.warm_up()``); seconds spent (0 without a hook)."""
+    fn = getattr(engine, "warm_up", None)
+    if fn is None:
+        return 0.0
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
 
 
 def _rss_bytes() -> int:
@@ -50,6 +101,16 @@ def _rss_bytes() -> int:
 
 def _is_oom(e: BaseException) -> bool:
     return isinstance(e, MemoryError) or "OutOfMemoryError" in type(e).__name__ or "out of memory" in str(e).lower()
+
+
+def is_sticky_cuda_error(e: BaseException) -> bool:
+    """A CUDA error that leaves the context unusable (torch raises ``torch.AcceleratorError`` or a
+    ``RuntimeError`` whose message starts "CUDA error: ..."); out of memory is not one."""
+    if _is_oom(e):
+        return False
+    msg = str(e).lower()
+    cuda = "cuda" in msg or "AcceleratorError" in type(e).__name__
+    return cuda and any(k in msg for k in STICKY_CUDA_ERRORS)
 
 
 def _set_threads(n: int) -> None:
@@ -65,12 +126,44 @@ def _torch_after_load(n: int) -> None:
         torch.set_num_threads(n)
 
 
-def _free_accelerator_memory() -> None:
+def _free_accelerator_memory(engine: Any = None) -> None:
+    """Call after the failed request's exception (and its traceback's frames) is gone: collect what
+    only reference cycles still hold, then let the engine return its cached blocks."""
+    gc.collect()
+    release = getattr(engine, "release_memory", None)
+    if release is not None:
+        release()
+        return
     import sys
 
     torch = sys.modules.get("torch")
     if torch is not None and torch.cuda.is_available():
         torch.cuda.empty_cache()
+
+
+def _glibc() -> Any:
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return libc if hasattr(libc, "malloc_trim") else None
+    except OSError:
+        return None
+
+
+_LIBC = _glibc()
+
+
+def tidy_heap() -> None:
+    """After each request: collect the reference cycles it left (the frame encoder's closures hold
+    their encoder; CPython's oldest generation is collected rarely, so they piled up, ~1.6 kB of
+    Python objects a request) and hand the freed heap pages back to the OS (glibc ``malloc_trim``),
+    so the worker's resident size stays flat instead of creeping up request by request. Cheap once
+    the start-up objects are frozen (``gc.freeze`` before ready)."""
+    gc.collect()
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
 
 
 class _Channel:
@@ -112,21 +205,30 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
 
     t0 = time.perf_counter()
     try:
-        engine = load_engine(cfg["engine"], cfg.get("weights"), device)
+        factory = engine_factory(cfg["engine"])
+        bound = bind_device(factory, device)
+        engine = factory.load(weights=cfg.get("weights"), device=device)
         _torch_after_load(int(cfg.get("threads", 1)))
+        load_s = time.perf_counter() - t0
+        warm_s = warm_up(engine)  # one real inference: the first request pays no kernel set-up
     except BaseException as e:  # noqa: BLE001 - reported to the pool, which backs off
         log.error("engine failed to load", extra={"error": repr(e)})
         try:
             chan.send(("load_failed", {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}))
         finally:
             os._exit(3)
+    # what loading and the warm-up made lives as long as the process: out of the collector's way, so
+    # that the collection after each request (tidy_heap) scans only what requests make (~0.1 ms)
+    gc.collect()
+    gc.freeze()
     accepts_stop = "should_stop" in inspect.signature(engine.refine).parameters
     chan.send(("ready", {"pid": os.getpid(), "device": str(getattr(engine, "device", device)),
                          "version": str(getattr(engine, "version", "")), "load_s": time.perf_counter() - t0,
+                         "warm_up_s": warm_s, "bound_device": bound,
                          "threads": int(cfg.get("threads", 1)), "cancellable": accepts_stop}))
-    log.info("worker ready", extra={"load_s": round(time.perf_counter() - t0, 3)})
+    log.info("worker ready", extra={"load_s": round(load_s, 3), "warm_up_s": round(warm_s, 3), "bound_device": bound})
 
-    jobs: "queue.Queue[Optional[tuple[int, dict]]]" = queue.Queue()
+    jobs: "queue.Queue[Optional[tuple[int, Job]]]" = queue.Queue()
     cancelled: set[int] = set()
     lock = threading.Lock()
 
@@ -148,35 +250,43 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
     threading.Thread(target=reader, name="reader", daemon=True).start()
 
     while (item := jobs.get()) is not None:
-        job_id, payload = item
+        job_id, job = item
         with lock:
             if job_id in cancelled:
                 cancelled.discard(job_id)
                 chan.send(("error", job_id, {"kind": "cancelled", "message": "cancelled before start"}))
                 continue
         state["job"] = job_id
-        kwargs = {}
-        if accepts_stop:
-            kwargs["should_stop"] = lambda jid=job_id: jid in cancelled
+        should_stop = (lambda jid=job_id: jid in cancelled) if accepts_stop else None
         t = time.perf_counter()
+        reply = None
         try:
-            if payload.get("kind") == "score":
-                res = engine.assess(payload["frame"], payload["labels"], payload.get("foreground"),
-                                    min_size=payload.get("min_size"))
-            else:
-                res = engine.refine(payload["frame"], payload["initial"], payload.get("foreground"),
-                                    payload["params"], **kwargs)
+            res = job.run(engine, should_stop)  # dispatch by type: RefineJob → refine, ScoreJob → assess
             reply = ("result", job_id, {"result": res, "run_s": time.perf_counter() - t})
         except BaseException as e:  # noqa: BLE001 - every job gets an answer
             reply = ("error", job_id, _describe_error(e))
-            if reply[2]["kind"] == "oom":
-                _free_accelerator_memory()
-            log.warning(f"{payload.get('kind', 'refine')} failed",
-                        extra={"job": job_id, "request_id": payload.get("request_id"), "error": repr(e)})
+            log.warning(f"{job.kind} failed", extra={"job": job_id, "request_id": job.request_id, "error": repr(e)})
+        # Out of the except block: the exception, its traceback and the engine frames it kept alive
+        # (with the failed request's tensors) are gone now, so the cache can really be emptied.
+        res = job = None
+        kind = reply[2]["kind"] if reply[0] == "error" else None
+        if kind == "oom":
+            _free_accelerator_memory(engine)
         state["job"] = None
         with lock:
             cancelled.discard(job_id)
+        if reply[0] == "result":
+            reply[2]["sent_at"] = time.monotonic()  # the pool measures the way back from here
         chan.send(reply)
+        reply = None
+        if kind != "fatal":
+            tidy_heap()  # after the answer, so the request does not wait for it
+        if kind == "fatal":
+            # the CUDA context is corrupt: every later request would fail too. Answered; now go,
+            # and let the pool start a fresh process (a fresh context) in this slot.
+            log.error("sticky accelerator error: the worker exits to be replaced", extra={"job": job_id})
+            stop.set()
+            os._exit(FATAL_EXIT_CODE)
     stop.set()
 
 
@@ -187,4 +297,6 @@ def _describe_error(e: BaseException) -> dict[str, Any]:
         return {"kind": "input", "field": e.field, "message": e.message}
     if _is_oom(e):
         return {"kind": "oom", "message": f"{type(e).__name__}: {e}"}
+    if is_sticky_cuda_error(e):
+        return {"kind": "fatal", "message": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=20)}
     return {"kind": "engine", "message": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=20)}

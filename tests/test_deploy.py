@@ -230,13 +230,72 @@ def test_schema_validation_reports_an_invalid_field(tree, break_it, needles):
     ('--index-url "${TORCH_INDEX_URL}" "${TORCH_PIN}"', '--index-url "${TORCH_INDEX_URL}" numpy',
      ("no `pip install ${TORCH_PIN}`",)),
     ("FROM cpu-base AS cpu\n", "FROM cpu-base AS cpu-final\n", ("no `cpu` target",)),
-    ("ARG CUDA_IMAGE=nvidia/cuda:12.8.1-base-ubuntu24.04", "ARG CUDA_IMAGE=ubuntu:24.04", ("target gpu is based on",)),
+    ("ARG CUDA_IMAGE=nvidia/cuda:13.0.3-base-ubuntu24.04", "ARG CUDA_IMAGE=ubuntu:24.04", ("target gpu is based on",)),
     ("    PYTHONUNBUFFERED=1 \\", "    PYTHONUNBUFFERED=1 OMP_NUM_THREADS=4 \\", ("OMP_NUM_THREADS",)),
 ])
 def test_dockerfile_check_reports_a_broken_dockerfile(tree, old, new, needles):
     assert tree.dockerfile() == []
     tree.edit("Dockerfile", old, new)
     _one(tree.dockerfile(), *needles)
+
+
+# ------------------------------------------------------------------ GPU: image CUDA vs the torch wheel, scheduling
+def test_the_gpu_image_cuda_is_the_torch_wheels():
+    """The repository's pair: PyPI's torch 2.13.0 is CUDA 13.0 (cuda-toolkit 13.0.3), the base is CUDA 13.0."""
+    assert V.TORCH_WHEEL_CUDA[V.makefile_torch_pin(ROOT / "Makefile")] == "13.0"
+    assert V.gpu_image_cuda(ROOT / "Dockerfile") == (13, 0)
+    assert V.check_gpu_cuda(ROOT / "Dockerfile", ROOT / "Makefile") == []
+
+
+@pytest.mark.parametrize("edits, needles", [
+    # the base this repository had: torch 2.13.0's CUDA 13 wheel on a CUDA 12.8 image
+    ([("nvidia/cuda:13.0.3-base-ubuntu24.04", "nvidia/cuda:12.8.1-base-ubuntu24.04")],
+     ("CUDA 12.8", "CUDA 13.0 build", "majors differ", ">= 580")),
+    ([("nvidia/cuda:13.0.3-base-ubuntu24.04", "nvidia/cuda:13.2.0-base-ubuntu24.04")], ("newer than",)),
+    # a CUDA 12.8 wheel from the PyTorch index on the CUDA 13 base
+    ([("ARG TORCH_INDEX_URL=https://pypi.org/simple", "ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128")],
+     ("CUDA 13.0", "PyTorch index", "CUDA 12.8 build")),
+    ([("ARG TORCH_INDEX_URL=https://pypi.org/simple", "ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu")],
+     ("CPU-only index",)),
+    ([("ARG TORCH_PIN=torch==2.13.0", "ARG TORCH_PIN=torch==2.99.0")], ("not known", "TORCH_WHEEL_CUDA")),
+])
+def test_the_gpu_image_cuda_check_reports_a_mismatch(tree, edits, needles):
+    check = lambda: V.check_gpu_cuda(tree.root / "Dockerfile", tree.root / "Makefile")  # noqa: E731
+    assert check() == []
+    for old, new in edits:
+        tree.edit("Dockerfile", old, new)
+    _one(check(), *needles)
+
+
+def test_the_cuda_12_pair_passes(tree):
+    """The documented build for drivers 570-579: the CUDA 12.8 base with PyTorch's cu128 wheel."""
+    tree.edit("Dockerfile", "nvidia/cuda:13.0.3-base-ubuntu24.04", "nvidia/cuda:12.8.1-base-ubuntu24.04")
+    tree.edit("Dockerfile", "ARG TORCH_INDEX_URL=https://pypi.org/simple",
+              "ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128")
+    assert V.check_gpu_cuda(tree.root / "Dockerfile", tree.root / "Makefile") == []
+    # and the Kubernetes floor follows the image: driver > 579 is still asked for, more than CUDA 12 needs
+    assert tree.k8s() == []
+
+
+def test_the_gpu_deployment_asks_for_the_nvidia_runtime_and_a_new_enough_driver():
+    docs = list(yaml.safe_load_all((ROOT / "deploy" / "k8s" / "deployment.yaml").read_text()))
+    spec = docs[0]["spec"]["template"]["spec"]
+    assert spec["runtimeClassName"] == "nvidia"
+    terms = spec["affinity"]["nodeAffinity"]["requiredDuringSchedulingIgnoredDuringExecution"]["nodeSelectorTerms"]
+    assert [V._driver_floor(t) for t in terms] == [580, 580]
+    assert {t["matchExpressions"][0]["key"] for t in terms} == set(V.DRIVER_MAJOR_LABELS)
+
+
+@pytest.mark.parametrize("old, new, needles", [
+    ("      runtimeClassName: nvidia\n", "", ("runtimeClassName",)),
+    ('values: ["579"]', 'values: ["569"]', ("admits drivers from 570", "CUDA 13.0 needs driver >= 580")),
+    ("operator: Gt", "operator: Exists", ("no required node affinity on the driver version",)),
+    ("key: nvidia.com/cuda.driver.major", "key: nvidia.com/gpu.present", ("every nodeSelectorTerm",)),
+])
+def test_k8s_gpu_scheduling_check_reports_a_broken_manifest(tree, old, new, needles):
+    assert tree.k8s() == []
+    tree.edit("deploy/k8s/deployment.yaml", old, new)
+    _one(tree.k8s(), *needles)
 
 
 def test_torch_pin_follows_the_makefile(tree):

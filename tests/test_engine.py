@@ -374,8 +374,12 @@ def test_cache_on_and_off_give_identical_results(refiner, scene, growing_tree, p
                                                                     split_pool=pool, **SMALL))]
     assert np.array_equal(out[0].labels, out[1].labels)
     assert np.array_equal(out[0].uncertainty, out[1].uncertainty)
-    assert out[0].score == out[1].score
-    assert out[0].stats.graphs == out[1].stats.graphs
+    # the promise (README, docs/performance.md): the same output bit for bit, score included. It holds
+    # because both modes run the networks on batches of the same make-up: crops in fixed chunks of 8, the
+    # children of a leaf scored in one SGS-Net call (when the uncached mode scored the parent in the same
+    # call, the scores differed in the 8th digit on an AMD EPYC: a GEMM's rounding depends on its rows)
+    assert out[0].score == out[1].score, (out[0].score, out[1].score)
+    assert out[0].stats.graphs == out[1].stats.graphs and out[0].stats.accepted == out[1].stats.accepted
     assert out[0].stats.cache_misses < out[1].stats.cache_misses
 
 

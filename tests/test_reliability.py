@@ -191,18 +191,34 @@ def test_restart_backoff_doubles_resets_and_is_counted(one_worker) -> None:
     RestClient(url).refine(rgb, initial, depth, intrinsics=intr)  # a success resets the back-off
     before_metric = metric(url, "rice_worker_restarts_total", reason="exit")
     before_slot = snapshot(url)["workers"][0]["restarts"]
-    held = [_restarting_for(url, snapshot(url)["workers"][0]["pid"]) for _ in range(3)]
-    print("\nrestart back-off (s):", [round(h, 2) for h in held])
-    # consecutive failures: at once, then restart_backoff_s × 2, × 4 (0, 1.0, 2.0 s)
-    assert held[0] < 0.4, held
-    # the clock starts when the test sees the death, up to a few polls after the pool did: 0.3 s of
-    # slack below each back-off (0.77 s seen once on a loaded 2-core machine)
-    assert 0.7 <= held[1] < 2.0, held
-    assert 1.7 <= held[2] < 3.5 and held[2] > held[1] + 0.5, held
-    assert metric(url, "rice_worker_restarts_total", reason="exit") == before_metric + 3
-    assert snapshot(url)["workers"][0]["restarts"] == before_slot + 3
-    RestClient(url).refine(rgb, initial, depth, intrinsics=intr)
-    assert _restarting_for(url, snapshot(url)["workers"][0]["pid"]) < 0.4, "a success did not reset the back-off"
+    # the delays the pool plans, from its own "worker restart planned" records: exact on any machine
+    planned: list[float] = []
+    pool_log = logging.getLogger("rice.pool")
+    handler = logging.Handler()
+    handler.emit = lambda r: planned.append(r.delay_s) if r.getMessage() == "worker restart planned" else None
+    old_level = pool_log.level
+    pool_log.addHandler(handler)
+    pool_log.setLevel(logging.INFO)
+    try:
+        held = [_restarting_for(url, snapshot(url)["workers"][0]["pid"]) for _ in range(3)]
+        print("\nrestart back-off (s):", [round(h, 2) for h in held], "planned", planned)
+        # consecutive failures: at once, then restart_backoff_s × 2, × 4
+        assert planned == [0.0, 1.0, 2.0], planned
+        # ... and the slot really waits them out. The clock starts when the test sees the death, up to a
+        # few /readyz polls after the pool did (0.77 s and 0.75 s seen for the 1.0 s on loaded 2-core machines),
+        # so the wall-clock bounds leave 0.5 s below and more above each delay: a machine 3–5× slower
+        # than an idle one polls slower, and the exact delays are checked above.
+        assert held[0] < 0.75, held
+        assert 0.5 <= held[1] < 3.0, held
+        assert 1.5 <= held[2] < 5.0 and held[2] > held[1] + 0.3, held
+        assert metric(url, "rice_worker_restarts_total", reason="exit") == before_metric + 3
+        assert snapshot(url)["workers"][0]["restarts"] == before_slot + 3
+        RestClient(url).refine(rgb, initial, depth, intrinsics=intr)
+        again = _restarting_for(url, snapshot(url)["workers"][0]["pid"])
+        assert planned[3:] == [0.0] and again < 0.75, ("a success did not reset the back-off", planned, again)
+    finally:
+        pool_log.removeHandler(handler)
+        pool_log.setLevel(old_level)
 
 
 # --------------------------------------------------------------------------- a `rice serve` process: soak, SIGTERM

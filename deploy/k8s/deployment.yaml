@@ -44,6 +44,24 @@ spec:
         fsGroup: 10001
         seccompProfile:
           type: RuntimeDefault
+      # the NVIDIA container runtime (made by the GPU Operator or nvidia-container-toolkit): it
+      # mounts the driver into the container; without it torch sees no GPU
+      runtimeClassName: nvidia
+      affinity:
+        nodeAffinity:
+          # the image's torch is a CUDA 13.0 build: nodes with an NVIDIA driver >= 580 only (labels
+          # of GPU Feature Discovery, part of the GPU Operator: cuda.driver-version.* in current
+          # releases, cuda.driver.* in older ones; the terms are alternatives)
+          requiredDuringSchedulingIgnoredDuringExecution:
+            nodeSelectorTerms:
+              - matchExpressions:
+                  - key: nvidia.com/cuda.driver-version.major
+                    operator: Gt
+                    values: ["579"]
+              - matchExpressions:
+                  - key: nvidia.com/cuda.driver.major
+                    operator: Gt
+                    values: ["579"]
       tolerations:
         # GPU node pools are commonly tainted so that only GPU pods land there
         - key: nvidia.com/gpu

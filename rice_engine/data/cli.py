@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 # objects per scene when --min/--max-objects are not given: TOD-like piles, or tabletop scenes as robots see them
-OBJECT_COUNTS = {"default": (20, 30), "realistic": (5, 15)}
+OBJECT_COUNTS = {"default": (20, 30), "realistic": (5, 15), "shelf": (4, 12)}
 
 
 def _synth(args: argparse.Namespace) -> int:
@@ -93,12 +93,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--start", type=int, default=0, help="index of the first scene")
     s.add_argument("--width", type=int, default=640)
     s.add_argument("--height", type=int, default=480)
-    s.add_argument("--min-objects", type=int, default=None, help="default 20 (default style), 5 (realistic)")
-    s.add_argument("--max-objects", type=int, default=None, help="default 30 (default style), 15 (realistic)")
+    s.add_argument("--min-objects", type=int, default=None, help="default 20 (default style), 5 (realistic), 4 (shelf)")
+    s.add_argument("--max-objects", type=int, default=None, help="default 30 (default style), 15 (realistic), 12 (shelf)")
     s.add_argument("--min-area", type=int, default=200, help="px; smaller visible objects are unlabelled")
-    s.add_argument("--style", choices=("default", "realistic"), default="default",
+    s.add_argument("--style", choices=("default", "realistic", "shelf"), default="default",
                    help="default: TOD-like piles (unchanged); realistic: scanned products, printed packaging, "
-                        "photo-textured tables, real sensor intrinsics and depth/colour defects")
+                        "photo-textured tables, real sensor intrinsics and depth/colour defects; shelf: the "
+                        "realistic objects packed in shelf bins and totes, seen from in front, sparse depth")
     s.add_argument("--assets", default=None, help="realistic: asset cache from `rice data assets` (default: "
                    "$RICE_ASSETS or ~/.cache/rice/assets; 'none' = generated assets only)")
     s.add_argument("--sensor", action="append", default=None,

@@ -17,7 +17,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .. import io
+from .. import image_io as io
 from ..types import Frame, InputError, Intrinsics, validate_labels
 
 META = "meta.json"

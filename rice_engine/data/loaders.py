@@ -48,7 +48,7 @@ from typing import Any, Iterator, Optional, Sequence, Union
 
 import numpy as np
 
-from .. import io
+from .. import image_io as io
 from ..geometry import intrinsics_from_xyz
 from ..types import Frame, InputError, Intrinsics, relabel_sequential, validate_labels
 from . import frame_format

@@ -32,6 +32,15 @@ R-CNN and PointGroup also predict false positives and miss objects:
 ``maskrcnn``   under-segmentation, false positives and misses, some bleeding
 ``pointgroup`` heavy under-segmentation (large merged groups) and misses
 =============  ===============================================================
+
+Two more profiles over-segment, for the Merge op (they are not among the paper's four):
+
+=================  ===========================================================
+``maskrcnn-over``  a Mask R-CNN that cuts objects in two (straight and edge
+                   cuts), some misses, false positives and bleeding
+``ucn-over``       a UCN that clusters one object as two or more segments:
+                   cuts and border fragments
+=================  ===========================================================
 """
 
 from __future__ import annotations
@@ -91,7 +100,12 @@ PROFILES: dict[str, PerturbConfig] = {
                               split_rate=0.03),
     "pointgroup": PerturbConfig(merge_rate=0.5, max_group=6, miss_rate=0.12, bleed_rate=0.1, false_positives=0.5,
                                 edge_split_rate=0.02),
+    "maskrcnn-over": PerturbConfig(split_rate=0.35, edge_split_rate=0.2, miss_rate=0.05, false_positives=0.5,
+                                   bleed_rate=0.1),
+    "ucn-over": PerturbConfig(split_rate=0.3, edge_split_rate=0.1, fragment_rate=0.3, bleed_rate=0.05, miss_rate=0.02),
 }
+UNDER_SEGMENTING = ("uoisnet3d", "ucn", "maskrcnn", "pointgroup")  # the paper's four
+OVER_SEGMENTING = ("maskrcnn-over", "ucn-over")
 
 
 # --------------------------------------------------------------------------- helpers

@@ -8,7 +8,7 @@ from typing import Optional, Sequence
 import cv2
 import numpy as np
 
-from .. import io
+from .. import image_io as io
 from ..types import InputError
 from .frame_format import list_frames, read_frame
 from ..viz import label_colours

@@ -63,7 +63,7 @@ from .frame_format import META, write_frame
 
 GENERATOR_VERSION = 1
 SPLITS = {"train": 0, "test": 1}
-STYLES = ("default", "realistic")
+STYLES = ("default", "realistic", "shelf")
 RANDOM_URDF_SPLIT = {"train": range(0, 900), "test": range(900, 1000)}
 
 # name → (visual obj, collision obj or None for the visual's convex hull, split, (min, max) size in m)
@@ -770,6 +770,10 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path) -> dict[str, Any]:
         from .realistic import generate_realistic_scene
 
         return generate_realistic_scene(cfg, index, out)
+    if cfg.style == "shelf":  # objects in shelf bins and totes (rice_engine.data.shelf)
+        from .shelf import generate_shelf_scene
+
+        return generate_shelf_scene(cfg, index, out)
 
     rng = scene_rng(cfg.seed, cfg.split, index)
     intr = tiny_intrinsics(cfg.width, cfg.height, cfg.fov_deg)

@@ -26,7 +26,8 @@ from tqdm import tqdm
 from ..metrics import METRIC_KEYS, frame_metrics, graph_score_target, mean_metrics
 from ..types import Frame, RefineParams
 
-EXPERIMENTS = ("sota", "ablation", "ranking", "ops", "figures", "prefers-truth", "cut-depth", "uncertainty")
+EXPERIMENTS = ("sota", "ablation", "ranking", "ops", "figures", "prefers-truth", "cut-depth", "uncertainty",
+               "generalisation")
 DEFAULT_METHODS = ("uoisnet3d", "ucn", "maskrcnn", "pointgroup", "classical")
 TABLE_KEYS = ("overlap_Pn", "overlap_Rn", "overlap_Fn", "boundary_Pn", "boundary_Rn", "boundary_Fn", "F@.75", "Fn@.75")
 
@@ -290,6 +291,10 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ["### Figures", ""] + [f"![]({Path(x).name})" for x in f["files"]] + [""]
         lines += [f"- {r['frame']}: F_n@.75 {_pct(r['initial_Fn@.75'])} → {_pct(r['rice_Fn@.75'])}" for r in f["frames"]]
         lines += ["", f"Sample tree: {f['tree_frame']}", ""]
+    if "generalisation" in results:
+        from .generalisation import markdown as markdown_generalisation
+
+        lines += [markdown_generalisation(results["generalisation"]), ""]
     return "\n".join(lines)
 
 
@@ -297,7 +302,9 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
                     methods: Sequence[str] = DEFAULT_METHODS, seeds: int = 5, limit: Optional[int] = None,
                     device: str = "auto", params: Optional[RefineParams] = None,
                     ablation_method: str = "uoisnet3d", figures_dir: Optional[str] = None,
-                    foreground: str = "estimate") -> dict[str, Any]:
+                    foreground: str = "estimate", holdouts: Sequence[str] = (),
+                    cache: Optional[Path] = None, presets: Optional[Sequence[str]] = None,
+                    holdout_limit: Optional[int] = None, report_only: bool = False) -> dict[str, Any]:
     from ..refiner import Refiner
 
     refiner = Refiner.load(weights, device=device)
@@ -340,5 +347,15 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
                              foreground)
     if "figures" in names:
         out["figures"] = make_figures(refiner, frames, Path(figures_dir or "docs"), method=methods[-1])
+    if "generalisation" in names:  # its own methods and both foregrounds: --methods/--foreground do not apply
+        from .generalisation import DEFAULT_PRESETS, PRESETS, run_generalisation
+
+        unknown = [p for p in presets or () if p not in PRESETS]
+        if unknown:
+            raise ValueError(f"unknown presets {unknown}; expected some of {list(PRESETS)}")
+        held = [(Path(h).name, load_frames(h, "auto", holdout_limit)) for h in holdouts]
+        out["generalisation"] = run_generalisation(refiner, frames, Path(data).name, params, holdouts=held,
+                                                   cache=cache, presets=tuple(presets or DEFAULT_PRESETS),
+                                                   run=not report_only)
     out["wall_s"] = time.time() - t0
     return out

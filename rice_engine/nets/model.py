@@ -79,6 +79,20 @@ def save_checkpoint(nets: RiceNets, path: Path | str, meta: Optional[dict[str, A
     tmp.replace(path)
 
 
+def update_checkpoint_meta(path: Path | str, **changes: Any) -> dict[str, Any]:
+    """Change the operating-point entries of a checkpoint's meta (the networks' tensors are copied
+    unchanged); returns the new meta. The way a recalibrated rule is shipped."""
+    path = Path(path)
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+    ck["meta"] = {**ck.get("meta", {}), **changes}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(ck, tmp)
+    tmp.replace(path)
+    return ck["meta"]
+
+
 def load_checkpoint(path: Path | str, map_location: str = "cpu") -> tuple[RiceNets, dict[str, Any]]:
     ck = torch.load(Path(path), map_location=map_location, weights_only=True)
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:

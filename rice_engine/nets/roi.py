@@ -154,10 +154,16 @@ def roi_crop_multilevel(
     boxes: [N,4] image pixels; levels: [N] int in 0..L-1 (e.g. ``pick_level``).
     offsets: per-level (dy, dx) cell-centre shifts (``RGBBackbone.level_offsets``).
     Returns [N,C,oh,ow] in the order of ``boxes``.
+
+    ``levels`` on the host (a CPU tensor or a list, as the engine passes them) costs the device no
+    synchronisation: the range check and the grouping by level run on the host and each level's
+    indices travel to the device without blocking. ``levels`` on the device works too (training),
+    at a few host synchronisations per call.
     """
     if len({f.shape[1] for f in features}) != 1:
         raise ValueError("all levels must have the same channel count (use FeatureAdapter)")
-    levels = torch.as_tensor(levels, device=boxes.device).long().reshape(-1)
+    on_host = not isinstance(levels, Tensor) or levels.device.type == "cpu"
+    levels = torch.as_tensor(levels, device="cpu" if on_host else boxes.device).long().reshape(-1)
     if levels.numel() != boxes.shape[0]:
         raise ValueError("levels must have one entry per box")
     if levels.numel() and (int(levels.min()) < 0 or int(levels.max()) >= len(features)):
@@ -174,8 +180,8 @@ def roi_crop_multilevel(
     if batch_index is not None:
         batch_index = torch.as_tensor(batch_index, device=boxes.device).long().reshape(-1)
     for lvl in torch.unique(levels).tolist():
-        idx = torch.nonzero(levels == lvl).reshape(-1)
-        bi = None if batch_index is None else batch_index[idx]
+        idx = to_device(torch.nonzero(levels == lvl).reshape(-1), boxes.device)
+        bi = None if batch_index is None else batch_index[idx.to(batch_index.device)]
         out[idx.to(out.device)] = roi_crop(
             features[lvl],
             boxes[idx],
@@ -188,3 +194,13 @@ def roi_crop_multilevel(
             padding_mode=padding_mode,
         ).to(dtype)
     return out
+
+
+def to_device(t: Tensor, device: torch.device | str) -> Tensor:
+    """``t`` (a CPU tensor) on ``device`` without a host synchronisation: a copy from pageable host
+    memory to a GPU waits for the stream, one from pinned memory does not (torch's pinned-memory
+    cache keeps the block until the copy has run). The tensor itself on the CPU."""
+    device = torch.device(device)
+    if device.type != "cuda" or t.device.type != "cpu":
+        return t.to(device)
+    return t.pin_memory().to(device, non_blocking=True)

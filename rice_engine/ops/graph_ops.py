@@ -18,7 +18,7 @@ import torch
 from scipy import ndimage
 
 from ..graph import Mask, SegGraph, crop_mask
-from ..types import RefineParams
+from ..types import THRESHOLD_FALLBACK, RefineParams
 from .add import add_candidates
 from .merge import merge_score
 from .select import draw_valid_perturbations
@@ -40,8 +40,9 @@ class Proposals:
         return bool(self.scores.size) and bool((self.scores >= threshold).any())
 
     def only(self, i: int) -> "Proposals":
-        """These proposals with every score but the ``i``-th set to 0 (a child of that one alone)."""
-        return Proposals(self.op, np.where(np.arange(len(self.scores)) == i, self.scores, 0.0), self.payloads,
+        """These proposals with every score but the ``i``-th set to −inf (a child of that one alone, at any
+        threshold: 0 would still pass a threshold of 0)."""
+        return Proposals(self.op, np.where(np.arange(len(self.scores)) == i, self.scores, -np.inf), self.payloads,
                          self.alternatives)
 
 
@@ -99,7 +100,7 @@ class OpContext:
         if params.threshold is None:  # unresolved (Refiner.resolve_params fills the model's value)
             import dataclasses
 
-            params = dataclasses.replace(params, threshold=0.7)
+            params = dataclasses.replace(params, threshold=THRESHOLD_FALLBACK)
         self.params = params
         self.foreground = foreground
         # mask key → (score of the best cut, its pieces, the pieces of alternative cuts) or None

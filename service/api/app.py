@@ -6,6 +6,8 @@ from fastapi import FastAPI
 
 import rice_engine
 
+from typing import Optional
+
 from ..config import Settings
 from ..core import RefineCore
 from ..metrics import ServiceMetrics
@@ -15,7 +17,9 @@ from .problems import install_handlers
 from .routes import MOUNTS, ROUTERS
 
 
-def create_app(settings: Settings, pool: WorkerPool, metrics: ServiceMetrics) -> FastAPI:
+def create_app(settings: Settings, pool: WorkerPool, metrics: ServiceMetrics,
+               core: Optional[RefineCore] = None) -> FastAPI:
+    """The REST front end over ``core`` (the pipeline both front ends share; built here when not given)."""
     app = FastAPI(
         title="RICE refinement service",
         version=rice_engine.__version__,
@@ -29,7 +33,7 @@ def create_app(settings: Settings, pool: WorkerPool, metrics: ServiceMetrics) ->
     app.state.settings = settings
     app.state.pool = pool
     app.state.metrics = metrics
-    app.state.core = RefineCore(settings, pool, metrics)
+    app.state.core = core or RefineCore(settings, pool, metrics)
     app.add_middleware(ObserveMiddleware, settings=settings, metrics=metrics)
     install_handlers(app)
     for router in ROUTERS:

@@ -1,23 +1,32 @@
 """What the routes share: the app's settings / pool / core / metrics as dependencies, content
-negotiation, body reading, multipart parsing and disconnect watching."""
+negotiation, body reading, multipart parsing, disconnect watching, and :func:`handle`, the one
+REST handler of every operation (refine, score): wire format → typed request → the shared
+pipeline (``core``) → typed result → wire format."""
 
 from __future__ import annotations
 
 import asyncio
 import json
-from typing import Annotated, Any, Callable, Optional
+import logging
+import time
+from typing import Annotated, Any, Optional
 
 from fastapi import Depends, Request
+from fastapi.responses import JSONResponse, Response
 from starlette.datastructures import Headers, UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 from .. import codecs
-from ..codecs import Blob
+from ..codecs import Blob, Operation
 from ..config import Settings
 from ..core import RefineCore
 from ..errors import InvalidRequest
+from ..logs import request_id_var
 from ..metrics import ServiceMetrics
 from ..pool import WorkerPool
+from ..proto_codec import parse_request_bytes, request_parts, response_message
+
+log = logging.getLogger("rice.api")
 
 PROTOBUF = "application/x-protobuf"
 BODY_TYPES = ("multipart/form-data", PROTOBUF, "application/protobuf")
@@ -140,13 +149,11 @@ async def parse_multipart(headers: Headers, body: bytes, max_part: int,
     return blobs, params
 
 
-async def read_request(request: Request, settings: Settings, *, image_fields: tuple[str, ...],
-                       options_model: type, from_protobuf: Callable[[bytes], tuple[dict[str, Blob], Any]]
-                       ) -> tuple[dict[str, Blob], Any, str]:
-    """(image blobs, validated options, field prefix) of a multipart or protobuf request body.
+async def read_request(request: Request, settings: Settings, op: Operation) -> tuple[dict[str, Blob], Any, str]:
+    """(image blobs, validated options, field prefix) of a multipart or protobuf request body of ``op``.
 
-    Multipart: the image parts and a JSON ``params`` part validated as ``options_model`` (field
-    names ``params.…``); protobuf: ``from_protobuf(body)`` (field names are proto paths).
+    Multipart: the image parts and a JSON ``params`` part validated as the operation's options (field
+    names ``params.…``); protobuf: the operation's request message (field names are proto paths).
     """
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype not in BODY_TYPES:
@@ -154,10 +161,41 @@ async def read_request(request: Request, settings: Settings, *, image_fields: tu
                              http_status=415)
     body = await read_body(request, settings.max_payload_bytes)
     if ctype == "multipart/form-data":
-        blobs, params = await parse_multipart(request.headers, body, settings.max_payload_bytes, image_fields)
-        return blobs, codecs.parse_options(params, prefix="params.", model=options_model), "params."
-    blobs, options = from_protobuf(body)
+        blobs, params = await parse_multipart(request.headers, body, settings.max_payload_bytes, op.image_fields)
+        return blobs, codecs.parse_options(params, prefix="params.", model=op.options_model), "params."
+    blobs, options = request_parts(parse_request_bytes(body, op))
     return blobs, options, ""
+
+
+async def handle(request: Request, settings: Settings, core: RefineCore, op: Operation) -> Response:
+    """One REST request of ``op``: read and decode it, run it on the pool, answer in the negotiated type
+    (JSON, protobuf, or for refine a bare labels PNG)."""
+    t0 = time.perf_counter()
+    want = negotiate(request.headers.get("accept"), allowed=op.replies)
+    blobs, options, prefix = await read_request(request, settings, op)
+    req = await core.decode(blobs, options, prefix=prefix, request_id=request.headers.get("x-request-id"))
+    request.scope["state"]["request_id"] = req.request_id
+    request_id_var.set(req.request_id)
+    try:
+        result, timings = await until_disconnect(request, core.run(req, started=t0))
+    except ClientGone:
+        log.info("client went away; request cancelled")
+        return Response(status_code=499)
+    timings["total"] = time.perf_counter() - t0
+    t_enc = time.perf_counter()
+    if want == "png":  # refine only (op.replies)
+        data = await asyncio.to_thread(codecs.encode_outputs, result, ("labels",), "png")
+        reply = Response(data["labels"].data, media_type="image/png", headers={
+            "X-Rice-Partial": str(result.partial).lower(), "X-Rice-Num-Objects": str(len(result.objects)),
+            "X-Rice-Score": f"{result.score:.6g}", "X-Rice-Model-Version": result.model_version,
+            "X-Rice-Notes": json.dumps(req.notes + list(result.notes))})
+    elif want == "protobuf":
+        msg = await asyncio.to_thread(response_message, result, req, timings)
+        reply = Response(msg.SerializeToString(), media_type=PROTOBUF)
+    else:
+        reply = JSONResponse(await asyncio.to_thread(codecs.reply_json, result, req, timings))  # renders here
+    core.reply_sent(req, timings, time.perf_counter() - t_enc)
+    return reply
 
 
 class ClientGone(Exception):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hmac
 import logging
 import time
 
@@ -10,6 +9,7 @@ from starlette.datastructures import Headers
 
 from ..codecs import new_request_id
 from ..config import Settings
+from ..core import ApiKeyCheck
 from ..errors import InvalidRequest, Unauthenticated
 from ..logs import request_id_var
 from ..metrics import ServiceMetrics
@@ -31,18 +31,13 @@ class ObserveMiddleware:
         self.app = app
         self.settings = settings
         self.metrics = metrics
-        self.key = settings.api_key.encode() if settings.api_key else None
+        self.auth = ApiKeyCheck(settings.api_key)
 
     def _authorized(self, headers: Headers, path: str) -> bool:
-        if self.key is None or (self.settings.public_probes and (path in PUBLIC_PATHS or path in DOC_PATHS
-                                                                 or path.startswith(DOC_PREFIXES))):
+        if self.settings.public_probes and (path in PUBLIC_PATHS or path in DOC_PATHS
+                                            or path.startswith(DOC_PREFIXES)):
             return True
-        given = headers.get("x-api-key")
-        if given is None:
-            auth = headers.get("authorization", "")
-            if auth[:7].lower() == "bearer ":
-                given = auth[7:].strip()
-        return given is not None and hmac.compare_digest(given.encode(), self.key)
+        return self.auth.allows(headers.get)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":

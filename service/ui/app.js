@@ -120,6 +120,10 @@
       if (!el.name || el.type === "checkbox") continue;
       const [group, key] = el.name.split(".");
       if (!key) continue;
+      if (el.dataset.kind === "bool") {  // a control the server added (service/api/routes/ui.py): "" = default
+        if (el.value !== "") (group === "tree" ? tree : budget)[key] = el.value === "true";
+        continue;
+      }
       const v = num(el.name);
       if (v !== undefined) (group === "tree" ? tree : budget)[key] = v;
     }

@@ -20,12 +20,14 @@ import numpy as np
 
 from . import errors as E
 from .images import decode_labels, decode_png, encode_png, npy_bytes, sniff
+from ._proto.rice.v1 import refiner_pb2 as _pb2  # the messages only (grpc is imported by GrpcClient)
 
 ImageInput = Union[np.ndarray, str, Path, bytes]
 DEFAULT_DEPTH_SCALE = 0.001  # metres per depth PNG unit (millimetres), the server's default
-TREE_FIELDS = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs", "margin",
-               "add_margin", "merge_margin", "delete_margin", "min_cut_step", "split_pool", "foreground_gate")
-BUDGET_FIELDS = ("max_nodes", "max_edges", "deadline_ms")
+# the tree / budget fields a request carries: those of the proto's TreeParams and Budget messages, in their
+# order (the server's RefineParams declares the same; tests/test_param_schema.py holds all of them together)
+TREE_FIELDS = tuple(f.name for f in _pb2.TreeParams.DESCRIPTOR.fields)
+BUDGET_FIELDS = tuple(f.name for f in _pb2.Budget.DESCRIPTOR.fields)
 _ENGINE_ONLY = ("cache",)  # RefineParams fields that change how the engine works, never its result
 
 
@@ -152,10 +154,10 @@ def build_options(*, intrinsics: Any = None, depth_scale: Optional[float] = None
                   request_id: Optional[str] = None) -> dict[str, Any]:
     """The JSON ``params`` object (the same shape as the protobuf request's fields).
 
-    ``params``: a dict of tree / budget fields (``iterations``, ``branch``, ``perturbations``,
+    ``params``: a dict of tree / budget fields (``TREE_FIELDS``: ``iterations``, ``branch``, ``perturbations``,
     ``threshold``, ``ops``, ``min_size``, ``use_sgs``, ``margin``, ``add_margin``, ``merge_margin``,
-    ``delete_margin``, ``min_cut_step``, ``split_pool``, ``foreground_gate``, ``max_nodes``, ``max_edges``,
-    ``deadline_ms``, ``seed``), or a ``RefineParams``.
+    ``delete_margin``, ``min_cut_step``, ``split_pool``, ``foreground_gate``; ``BUDGET_FIELDS``: ``max_nodes``,
+    ``max_edges``, ``deadline_ms``; and ``seed``), or a ``RefineParams``.
     """
     d: dict[str, Any] = {}
     if request_id:
@@ -206,9 +208,7 @@ def _float_map(a: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- protobuf
 def _pb():
-    from ._proto.rice.v1 import refiner_pb2
-
-    return refiner_pb2
+    return _pb2
 
 
 def _fill_images(req: Any, images: dict[str, Union[bytes, np.ndarray]]) -> None:
@@ -468,7 +468,7 @@ class GrpcClient:
                  root_certificates: Optional[bytes] = None, tls: bool = False, max_message_bytes: int = 256 << 20):
         import grpc
 
-        from ._proto.rice.v1 import refiner_pb2_grpc as pb_grpc
+        from .proto import refiner_pb2_grpc as pb_grpc
 
         opts = [("grpc.max_receive_message_length", max_message_bytes),
                 ("grpc.max_send_message_length", max_message_bytes)]

@@ -1,5 +1,8 @@
 """Reading and writing images, depth, labels and intrinsics (files or bytes).
 
+``rice_engine.image_io``; ``from rice_engine import io`` still gives this module (the old name,
+kept as an attribute of the package only: no module is named like the standard library's ``io``).
+
 OpenCV is the codec (PNG/JPEG, 8- and 16-bit); every function returns arrays in
 the project's conventions (see ``rice_engine.types``) and raises
 ``InputError`` naming the field when the data cannot be what it claims to be.
@@ -22,6 +25,18 @@ DEFAULT_DEPTH_SCALE = 0.001  # metres per PNG unit (millimetres)
 
 
 # --------------------------------------------------------------------------- headers
+def sniff(data: Union[bytes, bytearray, memoryview]) -> str:
+    """png | jpeg | npy | unknown, from the first bytes."""
+    head = bytes(data[:8])
+    if head.startswith(b"\x89PNG\r\n\x1a\n"):
+        return "png"
+    if head.startswith(b"\xff\xd8\xff"):
+        return "jpeg"
+    if head.startswith(b"\x93NUMPY"):
+        return "npy"
+    return "unknown"
+
+
 def image_size(data: bytes) -> Optional[tuple[int, int]]:
     """(width, height) read from a PNG or JPEG header without decoding; None if unknown.
 

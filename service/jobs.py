@@ -1,0 +1,84 @@
+"""The typed jobs the pool queues and a worker runs: one dataclass per operation.
+
+A front end decodes a request into a typed request (``codecs``), the request makes its job
+(``.job()``), the pool queues it and hands it to a worker, and the worker calls
+``job.run(engine)``: the pool and the worker dispatch on the job's type (``kind``), never on
+the keys of a dict. A job is pickled to the worker (``transport``), so this module stays light:
+numpy arrays, ``rice_engine.types`` and the standard library only (no FastAPI, gRPC or torch).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, ClassVar, Optional, Union
+
+import numpy as np
+
+from rice_engine.types import Frame, RefineParams, RefineResult, ScoreResult
+
+
+@dataclass
+class RefineJob:
+    """``engine.refine(frame, initial, foreground, params)``; the engine is told the time left."""
+
+    kind: ClassVar[str] = "refine"
+    frame: Frame
+    initial: np.ndarray  # uint16 H×W
+    foreground: Optional[np.ndarray]  # bool H×W
+    params: RefineParams
+    request_id: str = ""
+    # absolute time (time.monotonic()) at which the engine must stop, set by the pool at dispatch:
+    # the worker turns it into params.deadline_ms when the engine starts (the trip to it counts)
+    engine_deadline: Optional[float] = None
+
+    def pixels(self) -> int:
+        return int(self.frame.rgb.shape[0] * self.frame.rgb.shape[1])
+
+    def with_deadline(self, left_s: float, engine_deadline: float) -> "RefineJob":
+        """The copy sent to a worker: the engine may search ``left_s`` seconds, until ``engine_deadline``
+        (``time.monotonic()``; the pool has kept the reply's share of the deadline out of both)."""
+        return dataclasses.replace(self, params=dataclasses.replace(self.params, deadline_ms=max(1.0, left_s * 1000.0)),
+                                   engine_deadline=engine_deadline)
+
+    def run(self, engine: Any, should_stop: Optional[Callable[[], bool]] = None) -> RefineResult:
+        params = self.params
+        if self.engine_deadline is not None:  # the time the job spent reaching this process is not the engine's
+            left_ms = (self.engine_deadline - time.monotonic()) * 1000.0
+            params = dataclasses.replace(params, deadline_ms=max(1.0, left_ms))
+        kw = {} if should_stop is None else {"should_stop": should_stop}
+        return engine.refine(self.frame, self.initial, self.foreground, params, **kw)
+
+
+@dataclass
+class ScoreJob:
+    """``engine.assess(frame, labels, foreground, min_size)``: one fixed pass, no deadline inside."""
+
+    kind: ClassVar[str] = "score"
+    frame: Frame
+    labels: np.ndarray  # uint16 H×W
+    foreground: Optional[np.ndarray]  # bool H×W
+    min_size: Optional[int] = None
+    request_id: str = ""
+
+    def pixels(self) -> int:
+        return int(self.frame.rgb.shape[0] * self.frame.rgb.shape[1])
+
+    def run(self, engine: Any, should_stop: Optional[Callable[[], bool]] = None) -> ScoreResult:
+        return engine.assess(self.frame, self.labels, self.foreground, min_size=self.min_size)
+
+
+Job = Union[RefineJob, ScoreJob]
+JOB_TYPES: dict[str, type] = {"refine": RefineJob, "score": ScoreJob}
+
+
+def as_job(job: Union[Job, dict[str, Any]]) -> Job:
+    """A typed job, also from the plain dict older callers pass (``frame``, ``initial``, ``foreground``,
+    ``params``; or ``kind="score"`` with ``labels`` and ``min_size``)."""
+    if isinstance(job, (RefineJob, ScoreJob)):
+        return job
+    d = dict(job)
+    cls = JOB_TYPES[d.pop("kind", "refine")]
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in d.items() if k in names})

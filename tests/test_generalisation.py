@@ -1,0 +1,155 @@
+"""Leave-one-video-out (`rice eval --experiment generalisation`): the fold logic, the preset choice,
+the op audit, the resumable cache, and one real run end to end on a tiny labelled set."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from rice_engine.experiments import generalisation as G
+from rice_engine.graph import SegGraph
+from rice_engine.tree import SampleTree, TreeNode
+from rice_engine.types import RefineParams, TreeStats
+
+
+def rec(group, frame, preset, method, fg, initial, rice, **kw) -> G.Record:
+    return G.Record("d", group, frame, preset, method, fg, initial, rice, **kw)
+
+
+def records(gains: dict[tuple[str, str], float], truth_loss: dict[tuple[str, str], float]) -> list[G.Record]:
+    """Every method on two frames of each of three videos: initial 0.5, RICE 0.5 · (1 + gain) for a
+    (preset, video); the truth 1.0 → 1.0 − loss."""
+    out = []
+    for (preset, video), g in gains.items():
+        for f in range(2):
+            name = f"{video}/{f:06d}"
+            for fg in G.FOREGROUNDS:
+                for m in G.METHODS:
+                    if m == "truth":
+                        out.append(rec(video, name, preset, m, fg, 1.0, 1.0 - truth_loss.get((preset, video), 0.0)))
+                    else:
+                        out.append(rec(video, name, preset, m, fg, 0.5, 0.5 * (1 + g)))
+    return out
+
+
+def test_gain_is_relative_for_methods_and_points_for_the_truth():
+    rs = [rec("a", "a/1", "p", "uoisnet3d", "labels", 0.5, 0.6), rec("a", "a/2", "p", "uoisnet3d", "labels", 0.3, 0.4)]
+    assert G.gain(rs, "uoisnet3d") == pytest.approx(100 * (0.5 - 0.4) / 0.4)
+    assert G.gain([rec("a", "a/1", "p", "truth", "labels", 1.0, 0.97)], "truth") == pytest.approx(-3.0)
+    assert np.isnan(G.gain([], "truth"))
+
+
+def test_each_fold_chooses_on_the_other_videos_and_reports_the_held_out_one():
+    # preset A is better on videos 0000 and 0001, B on 0002; B costs the truth 1 point on 0000
+    gains = {("A", "0000"): 0.3, ("A", "0001"): 0.3, ("A", "0002"): 0.0,
+             ("B", "0000"): 0.1, ("B", "0001"): 0.1, ("B", "0002"): 0.9}
+    rs = records(gains, {("B", "0000"): 0.01})
+    out = G.lovo(rs, ["A", "B"])
+    chosen = {f["held_out"]: f["preset"] for f in out["folds"]}
+    # held out 0002: fit on 0000+0001 → A (+30 %); reported on 0002 with A: +0 %
+    assert chosen["0002"] == "A" and out["folds"][2]["table"]["uoisnet3d/labels"]["gain"] == pytest.approx(0.0)
+    # held out 0000: fit on 0001+0002 → B has the larger mean gain (+50 % vs +15 %) and loses no truth there
+    assert chosen["0000"] == "B"
+    # held out 0001: on 0000+0002 B's mean gain is larger and its truth loss (1 point on half the frames:
+    # 0.5) within the limit → B
+    assert chosen["0001"] == "B"
+    # the truth limit decides when it binds: B loses 4 points on 0000 (2 on 0000+0002)
+    rs = records(gains, {("B", "0000"): 0.04})
+    chosen = {f["held_out"]: f["preset"] for f in G.lovo(rs, ["A", "B"])["folds"]}
+    assert chosen["0001"] == "A" and chosen["0002"] == "A" and chosen["0000"] == "B"
+
+
+def test_a_preset_that_harms_the_truth_on_a_holdout_split_is_not_chosen():
+    gains = {("A", v): 0.1 for v in ("0000", "0001", "0002")} | {("B", v): 0.5 for v in ("0000", "0001", "0002")}
+    rs = records(gains, {})
+    hold = [G.Record("synth", "s0", "s0/v0", p, "truth", fg, 1.0, 0.95 if p == "B" else 1.0)
+            for p in ("A", "B") for fg in G.FOREGROUNDS]
+    assert G.choose(rs, ["A", "B"]) == "B"
+    assert G.choose(rs, ["A", "B"], hold) == "A"
+
+
+def test_complete_keeps_only_runs_every_preset_has():
+    rs = [rec("a", "a/1", "A", "truth", "labels", 1, 1), rec("a", "a/1", "B", "truth", "labels", 1, 1),
+          rec("a", "a/2", "A", "truth", "labels", 1, 1)]
+    assert {(r.frame, r.preset) for r in G.complete(rs, ["A", "B"])} == {("a/1", "A"), ("a/1", "B")}
+
+
+def test_path_op_audit_counts_each_merged_mask_and_whether_it_was_right():
+    gt = np.zeros((20, 30), np.uint16)
+    gt[2:8, 2:12], gt[2:8, 14:26], gt[12:18, 2:26] = 1, 2, 3
+    halves = gt.copy()
+    halves[2:8, 7:12] = 4  # object 1 in two pieces (1, 4); object 3 in two pieces (3, 5)
+    halves[12:18, 14:26] = 5
+    root = SegGraph.from_labels(halves, 1, 10)
+    right = halves.copy()
+    right[right == 4], right[right == 5] = 1, 3  # both merges right
+    wrong = halves.copy()
+    wrong[wrong == 2] = 1  # object 1's left half joined with object 2: wrong
+    for merged, n_right in ((right, 2), (wrong, 0)):
+        child = SegGraph.from_labels(merged, 1, 10)
+        tree = SampleTree([TreeNode(root, 0.5, None, "root", 0), TreeNode(child, 0.6, 0, "merge", 1)], TreeStats())
+        audit = G.path_op_audit(tree, 1, gt)
+        assert audit["merges"] == (2 if merged is right else 1) and audit["merges_right"] == n_right
+    # a split of object 1 into its halves is wrong (one object); the split of the root's merged 1+2 is right
+    split_child = SegGraph.from_labels(halves, 1, 10)
+    tree = SampleTree([TreeNode(SegGraph.from_labels(wrong, 1, 10), 0.5, None, "root", 0),
+                       TreeNode(split_child, 0.6, 0, "split", 1)], TreeStats())
+    assert G.path_op_audit(tree, 1, gt) == {"merges": 0, "merges_right": 0, "splits": 1, "splits_right": 1}
+
+
+def test_run_on_real_weights_is_resumable_and_reported(tmp_path):
+    """Two tiny 'videos' of box scenes, the real engine, two presets: a second call reads everything
+    from the cache (no refinement), and the report has a row per fold."""
+    from rice_engine.refiner import Refiner
+
+    from scenes import box_scene
+
+    frame, gt = box_scene()
+    frames = [(f"v{v}/{f:06d}", frame, gt) for v in range(2) for f in range(1)]
+    cache = tmp_path / "g.jsonl"
+    refiner = Refiner.load(device="cpu")
+    base = RefineParams(iterations=1, branch=2)
+    methods = ("truth", "uoisnet3d")
+    out = G.run_generalisation(refiner, frames, "boxes", base, presets=("shipped", "paper"), methods=methods,
+                               cache=cache)
+    lines = cache.read_text().splitlines()
+    assert len(lines) == 2 * 2 * 2 * 2  # presets × methods × foregrounds × frames
+    assert {json.loads(x)["group"] for x in lines} == {"v0", "v1"}
+    assert [f["held_out"] for f in out["folds"]] == ["v0", "v1"]
+    md = G.markdown(out)
+    assert "| v0 |" in md and "| **worst** |" in md
+
+    class NoRefine:  # a resumed run must not refine again
+        def refine(self, *a, **k):
+            raise AssertionError("refined although cached")
+
+    again = G.run_generalisation(NoRefine(), frames, "boxes", base, presets=("shipped", "paper"), methods=methods,
+                                 cache=cache)
+    assert G.markdown(again) == md
+    with pytest.raises(AssertionError):
+        G.run_generalisation(NoRefine(), frames, "boxes", replace(base), presets=("shipped", "paper+surface"),
+                             methods=methods, cache=cache)
+
+
+def test_update_checkpoint_meta_changes_the_rule_and_nothing_else(tmp_path):
+    import shutil
+
+    import torch
+
+    from pathlib import Path
+
+    import rice_engine
+    from rice_engine.nets.model import update_checkpoint_meta
+    from rice_engine.refiner import Refiner
+
+    shipped = Path(rice_engine.__file__).parent / "weights" / "rice_v1.pt"
+    ck = tmp_path / "c.pt"
+    shutil.copy(shipped, ck)
+    meta = update_checkpoint_meta(ck, merge_margin=0.123, rules_note="test")
+    assert meta["merge_margin"] == 0.123 and meta["threshold"] == torch.load(shipped, weights_only=True)["meta"]["threshold"]
+    a, b = torch.load(shipped, weights_only=True)["state"], torch.load(ck, weights_only=True)["state"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert Refiner.load(str(ck)).resolve_params().merge_margin == 0.123

@@ -1,0 +1,118 @@
+"""Ties that run one way (issue 27, item 3): what imports what, read from the source (no import is run).
+
+- the server imports only public names of the light client: the generated code as ``rice_client.proto``,
+  never ``rice_client._proto`` or the client's image code;
+- adjacency is the graph module's: ``graph.py`` imports nothing from ``ops/`` (``ops/merge.py`` re-exports
+  ``touching_pairs`` / ``neighbour_pairs`` from it);
+- ``types.py`` imports no other module of the project (``geometry.py`` imports it; ``depth_to_xyz`` lives
+  there and ``geometry`` re-exports it);
+- the metrics module knows nothing of the pool (the pool registers a ``PoolCollector``);
+- no module of the project is named like a standard-library one (``rice_engine.io`` is ``image_io``,
+  still reachable as the attribute ``rice_engine.io``).
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = {"rice_engine": REPO / "rice_engine", "service": REPO / "service",
+            "rice_client": REPO / "clients" / "python" / "rice_client"}
+
+
+def _module(path: Path) -> str:
+    for pkg, root in PACKAGES.items():
+        if path.is_relative_to(root):
+            parts = [pkg, *path.relative_to(root).with_suffix("").parts]
+            return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+    raise ValueError(path)
+
+
+def imports(path: Path) -> set[str]:
+    """Absolute names of every module ``path`` imports (module level and inside functions)."""
+    mod = _module(path)
+    package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module != "__future__":
+            base = node.module or ""
+            if node.level:
+                parent = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join(parent + ([base] if base else []))
+            out.add(base)
+            out.update(f"{base}.{a.name}" for a in node.names)
+    return out
+
+
+def _sources(pkg: str) -> list[Path]:
+    return sorted(p for p in PACKAGES[pkg].rglob("*.py") if "__pycache__" not in p.parts and "_proto" not in p.parts)
+
+
+def test_the_server_imports_only_public_client_names():
+    bad = {}
+    for path in _sources("service"):
+        private = sorted(n for n in imports(path) if n.startswith("rice_client.")
+                         and (any(p.startswith("_") and not p.startswith("__") for p in n.split("."))
+                              or n.startswith("rice_client.images")))
+        if private:
+            bad[str(path.relative_to(REPO))] = private
+    assert not bad, f"the server imports the client's private code: {bad} (use rice_client.proto)"
+
+
+def test_the_public_proto_module_is_the_generated_code():
+    from rice_client import proto
+    from rice_client._proto.rice.v1 import refiner_pb2, refiner_pb2_grpc  # the old path keeps working
+
+    assert proto.refiner_pb2 is refiner_pb2 and proto.refiner_pb2_grpc is refiner_pb2_grpc
+
+
+@pytest.mark.parametrize("module, forbidden", [
+    ("rice_engine/graph.py", "rice_engine.ops"),
+    ("rice_engine/types.py", "rice_engine."),
+    ("service/metrics.py", "service.pool"),
+])
+def test_base_modules_import_nothing_above_them(module, forbidden):
+    found = sorted(n for n in imports(REPO / module) if n.startswith(forbidden))
+    assert not found, f"{module} imports {found}"
+
+
+def test_moved_names_stay_importable():
+    import rice_engine
+    from rice_engine import geometry, graph, image_io, io, types
+    from rice_engine.ops import merge
+
+    assert io is image_io and rice_engine.io is image_io
+    assert merge.touching_pairs is graph.touching_pairs and merge.neighbour_pairs is graph.neighbour_pairs
+    assert geometry.depth_to_xyz is types.depth_to_xyz
+
+
+# modules that still share a standard-library name; inside their package they shadow nothing (absolute imports),
+# and renaming them is left open (issue 27: types.py is the name DESIGN.md gives the data types). No new one.
+STILL_NAMED_LIKE_STDLIB = {"rice_engine/types.py", "rice_engine/ops/select.py", "service/codecs.py"}
+
+
+def test_no_module_is_named_like_the_standard_library():
+    clashes = {str(p.relative_to(REPO)) for pkg in PACKAGES for p in _sources(pkg)
+               if p.stem in sys.stdlib_module_names and p.stem != "__init__"}
+    assert "rice_engine/io.py" not in clashes and (REPO / "rice_engine" / "image_io.py").is_file()
+    new = sorted(clashes - STILL_NAMED_LIKE_STDLIB)
+    assert not new, f"named like a standard-library module: {new}"
+
+
+def test_pool_gauges_come_from_a_registered_collector():
+    from service.metrics import PoolCollector, ServiceMetrics
+
+    m = ServiceMetrics()
+    assert not hasattr(m, "pool")
+    snap = {"queue_depth": 2, "queue_size": 8, "busy_workers": 1, "ready_workers": 1, "ready": True,
+            "workers": [{"slot": 0, "state": "busy", "rss_bytes": 123}]}
+    m.registry.register(PoolCollector(lambda: snap))
+    assert m.registry.get_sample_value("rice_queue_depth") == 2
+    assert m.registry.get_sample_value("rice_workers", {"state": "busy"}) == 1
+    assert m.registry.get_sample_value("rice_worker_rss_bytes", {"slot": "0"}) == 123

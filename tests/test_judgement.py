@@ -1,0 +1,197 @@
+"""``rice_engine.experiments.judgement.run_prefers_truth``: which pairs it forms and who wins each.
+
+SGS-Net's scores are replaced by a table (keyed by the graph's masks), the single mistakes and
+the SO-Net proposals by fixed graphs, so that every pair's outcome is known: the truth wins a
+pair when the candidate scores *no more than* the truth plus the margin of the candidate's op
+(``margin_for``: split → margin, merge → merge_margin, delete → delete_margin, add → add_margin),
+ties going to the truth as in the tree's acceptance rule; a proposal that truly improves on the
+kept truth is counted apart and left out of the wins.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rice_engine import RefineParams
+from rice_engine.data.mistakes import KINDS
+from rice_engine.experiments import judgement as J
+from rice_engine.graph import Mask, SegGraph
+from rice_engine.nets.config import NetConfig
+from rice_engine.nets.model import RiceNets
+from rice_engine.refiner import Refiner
+
+from scenes import box_scene
+
+# binary fractions: every sum below is exact
+TRUTH = 0.5
+MARGINS = dict(margin=0.125, merge_margin=0.0625, delete_margin=0.375, add_margin=0.25)
+# kind → (candidate score, truth wins?) with truth + margin_for(op) as the bar
+CASES = {
+    "split": (0.625, True),  # = 0.5 + margin: a tie goes to the truth
+    "merge": (0.625, False),  # > 0.5 + merge_margin (it would be a tie under the split margin)
+    "delete": (0.75, True),  # ≤ 0.5 + delete_margin (it would lose under the margin)
+    "add": (0.7, True),  # ≤ 0.5 + add_margin
+    "splitnet": (0.6, True),
+    "merge-splitnet": (0.6, False),  # > 0.5625
+    "deletenet": (0.9, False),  # > 0.875
+    "add-deletenet": (0.75, True),  # = 0.5 + add_margin
+}
+IMPROVING = 0.99  # the Add proposal that restores the small object: better than the truth, left out
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def refiner() -> Refiner:
+    torch.manual_seed(0)
+    return Refiner(RiceNets(NetConfig()), torch.device("cpu"), "test-judgement")
+
+
+def _rect(hw, y0, y1, x0, x1, origin="initial") -> Mask:
+    a = np.zeros(hw, bool)
+    a[y0:y1, x0:x1] = True
+    return Mask.from_full(a, origin)
+
+
+@pytest.fixture
+def staged(monkeypatch):
+    """One frame whose truth (masks ≥ min_size) lacks a small object, one frame with nothing the
+    engine would hold; fixed candidates; SGS-Net scores from a table."""
+    frame, gt = box_scene()
+    gt = gt.copy()
+    gt[2:14, 2:14] = 4  # 144 px: under min_size, so the kept truth lacks it
+    empty_gt = np.zeros_like(gt)
+    empty_gt[50:55, 50:55] = 1  # 25 px only: no mask is kept, the frame is skipped
+    hw = gt.shape
+    truth = SegGraph.from_labels(gt, 250)
+    assert len(truth.masks) == 3
+    m1, m2, m3 = truth.masks
+    left, right = _rect(hw, 30, 70, 20, 40, "split"), _rect(hw, 30, 70, 40, 60, "split")
+    merged = _rect(hw, 30, 70, 20, 100, "merge")
+    blob = _rect(hw, 112, 118, 2, 80, "add")  # background only
+    small = _rect(hw, 2, 14, 2, 14, "add")  # the missing object itself
+    graphs = {
+        "split": truth.replace([left, right, m2, m3]),
+        "merge": truth.replace([merged, m3]),
+        "delete": truth.replace([m1, m2]),
+        "add": truth.replace([m1, m2, m3, blob]),
+        "splitnet": truth.replace([m1, _rect(hw, 30, 50, 60, 100, "split"), _rect(hw, 50, 70, 60, 100, "split"), m3]),
+        "merge-splitnet": truth.replace([_rect(hw, 30, 70, 21, 100, "merge"), m3]),
+        "deletenet": truth.replace([m2, m3]),
+        "add-deletenet": truth.replace([m1, m2, m3, _rect(hw, 100, 118, 90, 100, "add")]),
+    }
+    improving = truth.replace([m1, m2, m3, small])
+    scores = {truth.keyset: TRUTH, improving.keyset: IMPROVING}
+    for kind, g in graphs.items():
+        assert g.keyset not in scores, kind
+        scores[g.keyset] = CASES[kind][0]
+    calls = {"mistakes": [], "proposals": 0}
+
+    def one_mistake(g, kind, rng, **kw):
+        assert g.keyset == truth.keyset
+        if kind == "add":
+            assert np.array_equal(kw["allowed"], gt == 0)  # false positives go on the background
+        calls["mistakes"].append(kind)
+        return graphs[kind]
+
+    def proposal_children(ctx, g, threshold):
+        assert g.keyset == truth.keyset and threshold == 0.25 and ctx.foreground is not None
+        calls["proposals"] += 1
+        return [(k, graphs[k]) for k in J.PROPOSAL_KINDS] + [("add-deletenet", improving)]
+
+    def score_graphs(ctx, gs, scopes, expandable=True):
+        return [scores[g.keyset] for g in gs]
+
+    from rice_engine import tree as tree_mod
+
+    monkeypatch.setattr(J, "one_mistake", one_mistake)
+    monkeypatch.setattr(J, "_proposal_children", proposal_children)
+    monkeypatch.setattr(tree_mod, "score_graphs", score_graphs)
+    return [("f", frame, gt), ("empty", frame, empty_gt)], calls
+
+
+def test_prefers_truth_pairs_and_win_rule(refiner, staged):
+    frames, calls = staged
+    r = J.run_prefers_truth(refiner, frames, RefineParams(threshold=0.25, **MARGINS), repeats=1,
+                            foreground="labels")
+    assert r["frames"] == 1  # the frame without a kept mask is skipped
+    assert calls["mistakes"] == list(KINDS) and calls["proposals"] == 1
+    assert (r["margin"], r["merge_margin"], r["delete_margin"], r["add_margin"]) == (0.125, 0.0625, 0.375, 0.25)
+    for kind, (score, wins) in CASES.items():
+        k = r["kinds"][kind]
+        assert k["pairs"] == 1, kind
+        assert k["truth_wins"] == float(wins), (kind, score, k)
+        assert k["median_gap"] == pytest.approx(score - TRUTH), kind
+    assert r["improving_proposals"] == {"splitnet": 0, "merge-splitnet": 0, "deletenet": 0, "add-deletenet": 1}
+    n_wins = sum(w for _, w in CASES.values())
+    assert r["overall"] == {"pairs": 8, "truth_wins": pytest.approx(n_wins / 8)}
+    assert r["mistakes_overall"] == {"pairs": 4, "truth_wins": pytest.approx(3 / 4)}
+    (row,) = r["per_frame"]
+    assert row["truth_sgs"] == TRUTH and row["truth_true"] < 1.0  # the kept truth lacks the small object
+    assert len(row["candidates"]) == 9 and row["candidates"][-1]["sgs"] == IMPROVING
+    assert row["candidates"][-1]["true"] > row["truth_true"]
+    lines = "\n".join(J.markdown_prefers_truth(r))
+    assert "| merge | 1 | 0.0 % |" in lines and "| split | 1 | 100.0 % |" in lines and "add-deletenet 1" in lines
+
+
+def test_prefers_truth_margins_come_from_the_checkpoint(refiner, staged, monkeypatch):
+    """No margins in the request: the checkpoint's, per op (a merge is judged by merge_margin)."""
+    frames, _ = staged
+    ckpt = Refiner(refiner.nets, torch.device("cpu"), "meta", {"threshold": 0.25, **MARGINS})
+    r = J.run_prefers_truth(ckpt, frames, None, repeats=1, foreground="labels")
+    assert {k: r["kinds"][k]["truth_wins"] for k in CASES} == {k: float(w) for k, (_, w) in CASES.items()}
+    # the same candidates under one margin for every op: merge ties, delete and add lose
+    plain = Refiner(refiner.nets, torch.device("cpu"), "meta", {"threshold": 0.25, "margin": 0.125})
+    r2 = J.run_prefers_truth(plain, frames, None, repeats=1, foreground="labels")
+    assert r2["kinds"]["merge"]["truth_wins"] == 1.0 and r2["kinds"]["delete"]["truth_wins"] == 0.0
+    assert r2["kinds"]["add"]["truth_wins"] == 0.0 and r2["kinds"]["add-deletenet"]["truth_wins"] == 0.0
+
+
+def _proposal_context(refiner, threshold: float):
+    from rice_engine.encoding import FrameEncoder
+    from rice_engine.ops.graph_ops import OpContext
+
+    frame, gt = box_scene()
+    p = refiner.resolve_params(RefineParams(threshold=threshold, min_size=30))
+    truth = SegGraph.from_labels(gt, 30)
+    enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
+    fg = gt > 0
+    fg[2:24, 2:62] = True  # an uncovered region for the Add op
+    return OpContext(enc, p, fg), OpContext(enc, p, None), truth
+
+
+def _check_single_changes(out, truth) -> None:
+    kinds = [k for k, _ in out]
+    assert set(kinds) == set(J.PROPOSAL_KINDS)
+    n = len(truth.masks)
+    for kind, child in out:
+        same = sum(any(c.iou(t) == 1.0 for t in truth.masks) for c in child.masks)
+        if kind == "splitnet":  # one mask cut into two pieces or more, the others untouched
+            assert len(child.masks) > n and same == n - 1, kind
+        else:
+            assert len(child.masks) == n + {"merge-splitnet": -1, "deletenet": -1, "add-deletenet": 1}[kind], kind
+            assert same == n - {"merge-splitnet": 2, "deletenet": 1, "add-deletenet": 0}[kind], kind
+    assert kinds.count("deletenet") == n and kinds.count("merge-splitnet") == len(truth.touching)
+
+
+def test_proposal_children_apply_each_passing_proposal_alone(refiner):
+    """Without the stand-ins: every proposal scoring ≥ threshold becomes one child, one change from the truth."""
+    ctx, no_fg, truth = _proposal_context(refiner, 0.01)  # every proposal of the random networks passes
+    _check_single_changes(J._proposal_children(ctx, truth, 0.01), truth)
+    assert J._proposal_children(ctx, truth, 1.01) == []  # a threshold above every score: no child
+    assert "add-deletenet" not in {k for k, _ in J._proposal_children(no_fg, truth, 0.01)}
+
+
+# Proposals.only(i) once zeroed the other scores, which a threshold of 0 still admits, so each "single"
+# proposal child applied up to params.perturbations proposals (every mask deleted at once, ...)
+def test_proposal_children_at_threshold_zero_are_single_changes_too(refiner):
+    ctx, _, truth = _proposal_context(refiner, 0.0)
+    _check_single_changes(J._proposal_children(ctx, truth, 0.0), truth)
