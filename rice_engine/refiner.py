@@ -275,7 +275,7 @@ class Refiner:
         # frames: under a deadline none of them starts when it would end late. The backbone and the root's
         # scoring are skipped only when even their fastest recent run would not fit (skipping teaches
         # nothing new, so each skip also lowers the estimate: a machine that got faster is tried again)
-        root_estimate = min(self._root_costs, default=0.0) * root.num_nodes
+        root_estimate = min(self._root_costs, default=0.0) * root.num_nodes if params.use_sgs else 0.0
         backbone_estimate = min(self._backbone_costs, default=0.0) * initial.size
         if (search_deadline is not None
                 and time.perf_counter() + DEADLINE_SAFETY * (backbone_estimate + root_estimate) >= search_deadline):
@@ -298,9 +298,6 @@ class Refiner:
                               post_s_per_graph=after_per_graph)
             if tree.root_s > 0:
                 self._root_costs.append(tree.root_s / root.num_nodes)
-            elif not params.use_sgs and tree.expansion_s > 0 and tree.stats.expansions:
-                # no root scoring to learn from: the first expansion, which encoded the root, stands in
-                self._root_costs.append(tree.first_expansion_s / root.num_nodes)
             if tree.expansion_s > 0:
                 self._expansion_costs.append(tree.expansion_s)
             timings["tree"] = time.perf_counter() - t

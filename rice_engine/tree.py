@@ -48,7 +48,6 @@ class SampleTree:
     rejected: list[TreeNode] = field(default_factory=list)
     root_s: float = 0.0  # seconds the root's encoding and scoring took (0: not scored)
     expansion_s: float = 0.0  # the median leaf expansion of this search, seconds (0: none measured)
-    first_expansion_s: float = 0.0  # the first leaf expansion, seconds (0: none measured)
 
     def leaves(self) -> list[int]:
         return [i for i, n in enumerate(self.nodes) if not n.children]
@@ -158,17 +157,15 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
             started, last_nodes = now, leaf.graph.num_nodes
             # the costliest expansion so far, scaled up to this leaf's size (leaves grow as the search
             # splits masks; never scaled down: an expansion's fixed costs stay). Before the first: the
-            # root's scoring or the caller's history; without SGS-Net nothing encoded the root, so its
-            # encoding falls to the first expansion
+            # root's scoring or the caller's history
             longest = (max(t * max(1.0, last_nodes / n) for t, n in measured) if measured else
-                       max(t_root, expansion_estimate_s, 0.0 if use_sgs else root_estimate_s))
+                       max(t_root, expansion_estimate_s))
             after = post_s_per_graph * (len(tree.nodes) + len(tree.rejected) + p.branch)
             if ((deadline is not None and now + DEADLINE_SAFETY * longest + after >= deadline)
                     or (should_stop is not None and should_stop())):
                 tree.partial = True
                 stop = True
                 break
-            leaf = tree.nodes[leaf_id]
             g = leaf.graph
             scope = enc.new_scope()
             props: dict[str, Proposals] = {}
@@ -233,7 +230,6 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     if started is not None and not tree.partial:  # the last leaf visited counts too
         measured.append((clock() - started, last_nodes))
     tree.expansion_s = float(np.median([t for t, _ in measured])) if measured else 0.0
-    tree.first_expansion_s = measured[0][0] if measured else 0.0
     _finish_stats(tree, total_nodes, total_edges, enc)
     return tree
 

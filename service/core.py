@@ -68,13 +68,14 @@ class RefineCore:
         counts from then (reading and decoding the request are part of it)."""
         t0 = time.perf_counter()
         field = operation_of(req).deadline_field
-        timeout_s, notes = deadline_from(self.settings, req.deadline_ms, client_remaining_s, field)
-        budget_s, _ = deadline_from(self.settings, req.deadline_ms, None, field)
+        budget_s, notes = deadline_from(self.settings, req.deadline_ms, None, field)
         # the requested deadline counts from the request's arrival (reading and decoding it are part of it);
         # a client's own deadline is read as the time it has left, so it is counted already
-        left_s = budget_s - (t0 - started if started is not None else 0.0)
+        timeout_s = left_s = budget_s
         if client_remaining_s is not None and math.isfinite(client_remaining_s):
-            left_s = min(left_s, client_remaining_s)
+            timeout_s = left_s = min(budget_s, max(0.0, client_remaining_s))
+        if started is not None:
+            left_s = min(left_s, budget_s - (t0 - started))
         req.notes.extend(notes)
         out = await self.pool.run(req.job(), timeout_s=timeout_s, request_id=req.request_id,
                                   left_s=max(0.0, left_s))

@@ -35,3 +35,27 @@ def real_service():
                        engine="rice_engine.refiner:Refiner", ready_s=600)
     yield srv
     srv.close(graceful=True)
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a module's tests: small networks on a shared 2-core machine run many times
+    faster so (use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``)."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def random_nets():
+    """Untrained networks of the default size, seeded: for tests of rules, not of what the weights learned."""
+    import torch
+
+    from rice_engine.nets.config import NetConfig
+    from rice_engine.nets.model import RiceNets
+
+    torch.manual_seed(0)
+    return RiceNets(NetConfig())

@@ -18,8 +18,6 @@ from rice_engine import RefineParams
 from rice_engine.data.mistakes import KINDS
 from rice_engine.experiments import judgement as J
 from rice_engine.graph import Mask, SegGraph
-from rice_engine.nets.config import NetConfig
-from rice_engine.nets.model import RiceNets
 from rice_engine.refiner import Refiner
 
 from scenes import box_scene
@@ -41,18 +39,12 @@ CASES = {
 IMPROVING = 0.99  # the Add proposal that restores the small object: better than the truth, left out
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def refiner() -> Refiner:
-    torch.manual_seed(0)
-    return Refiner(RiceNets(NetConfig()), torch.device("cpu"), "test-judgement")
+def refiner(random_nets) -> Refiner:
+    return Refiner(random_nets, torch.device("cpu"), "test-judgement")
 
 
 def _rect(hw, y0, y1, x0, x1, origin="initial") -> Mask:

@@ -15,7 +15,6 @@ import torch
 
 from rice_engine import RefineParams
 from rice_engine.graph import SegGraph
-from rice_engine.nets.config import NetConfig
 from rice_engine.nets.model import RiceNets
 from rice_engine.refiner import Refiner, gate_by_foreground
 from rice_engine.types import ALL_OPS
@@ -27,18 +26,12 @@ OWN = {"split": "margin", "merge": "merge_margin", "delete": "delete_margin", "a
 STRICT, LOOSE = 1.0, -1.0
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def nets() -> RiceNets:
-    torch.manual_seed(0)
-    return RiceNets(NetConfig())
+def nets(random_nets) -> RiceNets:
+    return random_nets
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,6 @@ import pytest
 import torch
 
 from rice_engine import RefineParams
-from rice_engine.nets.config import NetConfig
 from rice_engine.nets.model import RiceNets
 from rice_engine.refiner import Refiner
 from rice_engine.uncertainty import PROB_FLOOR, doubted_confidence, estimator_graphs, object_confidence
@@ -40,19 +39,12 @@ def _calibrated(p: float, a: float, b: float) -> float:
     return _sigmoid(a * math.log(max(p, PROB_FLOOR)) + b)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread: small networks on a shared 2-core machine run many times faster so."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def nets() -> RiceNets:
-    torch.manual_seed(0)
-    return RiceNets(NetConfig())
+def nets(random_nets) -> RiceNets:
+    return random_nets
 
 
 @pytest.fixture(scope="module")
