@@ -16,6 +16,7 @@ import base64
 import io as _io
 import math
 import re
+import time
 import uuid
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Callable, Literal, Optional, Union
@@ -527,11 +528,41 @@ def plain(x: Any) -> Any:
     return x
 
 
+# The stages of a request in the server, in the order it passes them (seconds); they add up to the reply's
+# ``total`` (``front_end`` is what is left: the event loop, the hops to and from threads, admission).
+# ``engine`` = ``search`` + ``post_search`` (the doubts, the uncertainty map and the confidences: work of
+# the method); ``worker_other`` is the worker's own time around the engine. The clients add
+# ``client_encode``, ``wire`` and ``client_decode``, which with ``total`` make the round trip.
+SERVER_STAGES = ("read", "decode", "queue_wait", "transfer_to_worker", "search", "post_search", "worker_other",
+                 "transfer_back", "encode", "front_end")
+POST_SEARCH = ("doubts", "uncertainty")  # the engine's stages after its search
+
+
 def timings(result: Union[RefineResult, ScoreResult], extra_timings: dict[str, float]) -> dict[str, float]:
-    """The reply's timings: the engine's (its own total survives as ``engine``) and the service's
-    (``total`` is the service's end-to-end time)."""
+    """The reply's timings: the engine's stages (its own total survives as ``engine``), the service's
+    (``total`` is the service's end-to-end time) and :data:`SERVER_STAGES`."""
     engine = {k: float(v) for k, v in result.timings.items()}
-    return {**engine, "engine": engine.get("total", 0.0), **extra_timings}
+    out = {**engine, "engine": engine.get("total", 0.0), **extra_timings}
+    post = sum(engine.get(k, 0.0) for k in POST_SEARCH)
+    out["search"], out["post_search"] = max(0.0, out["engine"] - post), post
+    if "worker" in out:
+        out["worker_other"] = max(0.0, out["worker"] - out["engine"])
+    if "total" in out:
+        out["front_end"] = max(0.0, out["total"] - sum(out.get(k, 0.0) for k in SERVER_STAGES if k != "front_end"))
+    return out
+
+
+def encode_arrays(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float],
+                  started: Optional[float] = None) -> dict[str, Encoded]:
+    """The reply's images (``req.arrays``), timed into ``extra_timings["encode"]``; with ``started`` (the
+    request's arrival, ``time.perf_counter()``) ``total`` is set when they are done. CPU-bound."""
+    t = time.perf_counter()
+    arrays = req.arrays(result)
+    now = time.perf_counter()
+    extra_timings["encode"] = now - t
+    if started is not None:
+        extra_timings["total"] = now - started
+    return arrays
 
 
 def summary(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float]) -> dict[str, Any]:
@@ -544,11 +575,13 @@ def summary(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timing
     return s
 
 
-def reply_json(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float]
-               ) -> dict[str, Any]:
-    """A whole JSON response: :func:`summary` and the request's images (base64). CPU-bound."""
+def reply_json(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float],
+               started: Optional[float] = None) -> dict[str, Any]:
+    """A whole JSON response: :func:`summary` and the request's images (base64). CPU-bound.
+    ``started``: see :func:`encode_arrays`."""
+    arrays = encode_arrays(result, req, extra_timings, started)
     s = summary(result, req, extra_timings)
-    s.update({k: v.to_json() for k, v in req.arrays(result).items()})
+    s.update({k: v.to_json() for k, v in arrays.items()})
     return s
 
 

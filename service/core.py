@@ -82,15 +82,15 @@ class RefineCore:
         return out.result, _timings(out, t0)
 
     def reply_sent(self, req: Decoded, timings: dict[str, float], encode_s: float) -> None:
-        """A front end encoded (and handed over) the reply: record the encoding in ``timings`` and, for a
-        refine (the one job whose engine is told the time left), teach the pool's reply budget what the
-        tail after the engine cost (the way back from the worker + encoding)."""
-        timings["encode"] = encode_s
+        """A front end built (and handed over) the reply in ``encode_s`` (images, message, serialisation):
+        for a refine (the one job whose engine is told the time left), teach the pool's reply budget what
+        the tail after the engine cost (the way back from the worker + all of that)."""
+        timings.setdefault("encode", encode_s)
         if isinstance(req, DecodedRequest):
             self.pool.reply_budget.observe(req.frame.height * req.frame.width,
                                            timings.get("transfer_back", 0.0) + encode_s)
 
 
 def _timings(out: PoolResult, t0: float) -> dict[str, float]:
-    return {"queue_wait": out.queue_wait_s, "worker": out.run_s, "transfer_back": out.back_s,
-            "service": time.perf_counter() - t0, "attempts": float(out.attempts)}
+    return {"queue_wait": out.queue_wait_s, "transfer_to_worker": out.to_worker_s, "worker": out.run_s,
+            "transfer_back": out.back_s, "service": time.perf_counter() - t0, "attempts": float(out.attempts)}

@@ -97,11 +97,14 @@ class RefinerServicer(pb_grpc.RefinerServicer):
         """One RefineRequest or ScoreRequest → its response; raises ServiceError."""
         rid = self._check(request)
         blobs, options = request_parts(request)
+        t_read = time.perf_counter()
         req = await self.core.decode(blobs, options, prefix="", request_id=rid)
+        t_dec = time.perf_counter()
         result, timings = await self.core.run(req, context.time_remaining(), started=t0)
-        timings["total"] = time.perf_counter() - t0
+        # the message itself is parsed before t0 (by the deserializer): its time is in the client's ``wire``
+        timings["read"], timings["decode"] = t_read - t0, t_dec - t_read
         t_enc = time.perf_counter()
-        msg = await asyncio.to_thread(response_message, result, req, timings)
+        msg = await asyncio.to_thread(response_message, result, req, timings, t0)
         self.core.reply_sent(req, timings, time.perf_counter() - t_enc)
         return msg
 

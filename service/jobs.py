@@ -48,7 +48,10 @@ class RefineJob:
             left_ms = (self.engine_deadline - time.monotonic()) * 1000.0
             params = dataclasses.replace(params, deadline_ms=max(1.0, left_ms))
         kw = {} if should_stop is None else {"should_stop": should_stop}
-        return engine.refine(self.frame, self.initial, self.foreground, params, **kw)
+        result = engine.refine(self.frame, self.initial, self.foreground, params, **kw)
+        if getattr(result, "doubt_map", None) is not None:  # in the uncertainty map already; no reply carries it
+            result = dataclasses.replace(result, doubt_map=None)  # (1.2 MB less through the pipe at 640×480)
+        return result
 
 
 @dataclass

@@ -73,6 +73,7 @@ class PoolResult:
     slot: int
     attempts: int
     back_s: float = 0.0  # the engine's return in the worker → the result in this process (pickle, pipe)
+    to_worker_s: float = 0.0  # the dispatch here → the job's start in the worker (sender thread, pickle, pipe)
 
 
 @dataclass(eq=False)
@@ -503,8 +504,11 @@ class WorkerPool:
                 self.counters["partial" if partial else "ok"] += 1
                 sent = info.get("sent_at")  # the worker's time.monotonic(), the same clock as the loop's
                 back_s = max(0.0, time.monotonic() - float(sent)) if sent is not None else 0.0
+                started = info.get("started_at")  # the worker's time.monotonic() when the job began
+                to_worker_s = max(0.0, float(started) - job.dispatched) if started is not None else 0.0
                 job.future.set_result(PoolResult(result=res, queue_wait_s=job.dispatched - job.enqueued,
-                                                 run_s=run_s, slot=w.slot, attempts=job.attempts, back_s=back_s))
+                                                 run_s=run_s, slot=w.slot, attempts=job.attempts, back_s=back_s,
+                                                 to_worker_s=to_worker_s))
         else:
             k = info.get("kind")
             if k == "input":

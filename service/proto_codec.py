@@ -9,8 +9,8 @@ from rice_client.proto import refiner_pb2 as pb
 
 from rice_engine.types import RefineResult, ScoreResult, param_specs
 
-from .codecs import (REFINE, SCORE, Blob, Decoded, Encoded, Operation, operation_of, parse_options, plain,
-                     timings)
+from .codecs import (REFINE, SCORE, Blob, Decoded, Encoded, Operation, encode_arrays, operation_of, parse_options,
+                     plain, timings)
 from .errors import InvalidRequest, ServiceError
 
 _ENC = {pb.Image.PNG: "png", pb.Image.JPEG: "jpeg", pb.Image.RAW: "raw", pb.Image.ENCODING_UNSPECIFIED: None}
@@ -124,15 +124,17 @@ def _score_fields(msg: pb.ScoreResponse, result: ScoreResult) -> None:
 _FIELDS = {REFINE.name: _refine_fields, SCORE.name: _score_fields}
 
 
-def response_message(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float]) -> Any:
+def response_message(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float],
+                     started: Optional[float] = None) -> Any:
     """The operation's response message (RefineResponse or ScoreResponse), built from the typed result.
-    CPU-bound (PNG encoding): run in a thread."""
+    CPU-bound (PNG encoding): run in a thread. ``started``: see :func:`codecs.encode_arrays`."""
+    arrays = encode_arrays(result, req, extra_timings, started)
     op = operation_of(req)
     msg = RESPONSE[op.name](request_id=req.request_id, score=float(result.score),
                             notes=list(req.notes) + list(result.notes), model_version=result.model_version,
                             width=req.frame.width, height=req.frame.height)
     _FIELDS[op.name](msg, result)
-    for name, e in req.arrays(result).items():
+    for name, e in arrays.items():
         getattr(msg, name).CopyFrom(_image(e))
     for k, v in timings(result, extra_timings).items():
         msg.timings[k] = float(v)

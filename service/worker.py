@@ -258,11 +258,12 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
                 continue
         state["job"] = job_id
         should_stop = (lambda jid=job_id: jid in cancelled) if accepts_stop else None
+        started_at = time.monotonic()  # the pool measures the way here from its dispatch
         t = time.perf_counter()
         reply = None
         try:
             res = job.run(engine, should_stop)  # dispatch by type: RefineJob → refine, ScoreJob → assess
-            reply = ("result", job_id, {"result": res, "run_s": time.perf_counter() - t})
+            reply = ("result", job_id, {"result": res, "run_s": time.perf_counter() - t, "started_at": started_at})
         except BaseException as e:  # noqa: BLE001 - every job gets an answer
             reply = ("error", job_id, _describe_error(e))
             log.warning(f"{job.kind} failed", extra={"job": job_id, "request_id": job.request_id, "error": repr(e)})

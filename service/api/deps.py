@@ -173,7 +173,9 @@ async def handle(request: Request, settings: Settings, core: RefineCore, op: Ope
     t0 = time.perf_counter()
     want = negotiate(request.headers.get("accept"), allowed=op.replies)
     blobs, options, prefix = await read_request(request, settings, op)
+    t_read = time.perf_counter()
     req = await core.decode(blobs, options, prefix=prefix, request_id=request.headers.get("x-request-id"))
+    t_dec = time.perf_counter()
     request.scope["state"]["request_id"] = req.request_id
     request_id_var.set(req.request_id)
     try:
@@ -181,7 +183,7 @@ async def handle(request: Request, settings: Settings, core: RefineCore, op: Ope
     except ClientGone:
         log.info("client went away; request cancelled")
         return Response(status_code=499)
-    timings["total"] = time.perf_counter() - t0
+    timings["read"], timings["decode"] = t_read - t0, t_dec - t_read
     t_enc = time.perf_counter()
     if want == "png":  # refine only (op.replies)
         data = await asyncio.to_thread(codecs.encode_outputs, result, ("labels",), "png")
@@ -190,10 +192,10 @@ async def handle(request: Request, settings: Settings, core: RefineCore, op: Ope
             "X-Rice-Score": f"{result.score:.6g}", "X-Rice-Model-Version": result.model_version,
             "X-Rice-Notes": json.dumps(req.notes + list(result.notes))})
     elif want == "protobuf":
-        msg = await asyncio.to_thread(response_message, result, req, timings)
+        msg = await asyncio.to_thread(response_message, result, req, timings, t0)
         reply = Response(msg.SerializeToString(), media_type=PROTOBUF)
     else:
-        reply = JSONResponse(await asyncio.to_thread(codecs.reply_json, result, req, timings))  # renders here
+        reply = JSONResponse(await asyncio.to_thread(codecs.reply_json, result, req, timings, t0))  # renders here
     core.reply_sent(req, timings, time.perf_counter() - t_enc)
     return reply
 

@@ -11,6 +11,11 @@ from .. import codecs
 from .deps import PROTOBUF
 
 
+TIMINGS_DOC = ("seconds: the engine's stages (its total as engine = search + post_search) and the server's, "
+               "read, decode, queue_wait, transfer_to_worker, worker_other, transfer_back, encode and front_end, "
+               "which with search and post_search add up to total (docs/performance.md)")
+
+
 class ImageOut(BaseModel):
     encoding: str = Field(description="png, or raw (little-endian float32)", examples=["png"])
     data: str = Field(description="base64 of the PNG / raw bytes")
@@ -45,7 +50,7 @@ class RefineResponseJSON(BaseModel):
     objects: list[ObjectOut]
     score: float
     stats: dict[str, Any]
-    timings: dict[str, float] = Field(description="seconds per engine stage, plus queue_wait, worker, service, total")
+    timings: dict[str, float] = Field(description=TIMINGS_DOC)
     partial: bool = Field(description="the deadline ended the search; the best graph so far")
     notes: list[str] = Field(description="e.g. budgets clamped to server limits")
 
@@ -74,7 +79,7 @@ class ScoreResponseJSON(BaseModel):
     objects: list[ScoredObjectOut] = Field(description="every id of the labels, in increasing order")
     missed: list[MissedOut] = Field(description="foreground no mask covers (the Add operation's candidates)")
     missed_labels: ImageOut = Field(description="uint16 PNG: missed region i painted i, 0 elsewhere")
-    timings: dict[str, float] = Field(description="seconds per engine stage, plus queue_wait, worker, service, total")
+    timings: dict[str, float] = Field(description=TIMINGS_DOC)
     notes: list[str]
 
 

@@ -12,9 +12,12 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
+import re
+import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Iterable, Iterator, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
@@ -77,12 +80,16 @@ def _load(value: ImageInput, name: str) -> Union[bytes, np.ndarray]:
     return p.read_bytes()
 
 
-def _encode_array(name: str, a: np.ndarray) -> Union[bytes, np.ndarray]:
-    """Arrays that PNG carries exactly become PNG bytes; float arrays stay arrays (sent raw)."""
+def _encode_array(name: str, a: np.ndarray, encoding: str = "png") -> Union[bytes, np.ndarray]:
+    """Arrays that PNG carries exactly become PNG bytes (``encoding="png"``) or stay arrays sent raw
+    (``"raw"``: no encoding or decoding on either side, larger on the wire); float arrays are always raw."""
+    if encoding not in ("png", "raw"):
+        raise ValueError(f"image encoding: expected png or raw, got {encoding!r}")
+    png = encode_png if encoding == "png" else np.ascontiguousarray
     if name == "rgb":
         if a.dtype != np.uint8 or a.ndim not in (2, 3):
             raise ValueError(f"rgb: expected a uint8 H×W×3 array, got {a.dtype} {a.shape}")
-        return encode_png(a)
+        return png(a)
     if name in ("initial", "labels", "foreground"):
         if a.dtype == bool:
             a = a.astype(np.uint8)
@@ -91,26 +98,70 @@ def _encode_array(name: str, a: np.ndarray) -> Union[bytes, np.ndarray]:
         lo, hi = (int(a.min()), int(a.max())) if a.size else (0, 0)
         if lo < 0 or hi > 65535:
             raise ValueError(f"{name}: ids must lie in [0, 65535], got [{lo}, {hi}]")
-        return encode_png(a.astype(np.uint16 if hi > 255 else np.uint8))
+        return png(a.astype(np.uint16 if hi > 255 else np.uint8))
     if name == "depth" and a.dtype == np.uint16:
-        return encode_png(a)
+        return png(a)
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
-def prepare_images(depth_scale: Optional[float] = None, **images: Optional[ImageInput]
-                   ) -> dict[str, Union[bytes, np.ndarray]]:
-    """Each given image as bytes to send (PNG/JPEG/.npy) or a float32 array (sent raw).
+def prepare_images(depth_scale: Optional[float] = None, *, image_encoding: str = "png",
+                   **images: Optional[ImageInput]) -> dict[str, Union[bytes, np.ndarray]]:
+    """Each given image as bytes to send (PNG/JPEG/.npy) or an array (sent raw).
 
-    ``depth_scale`` is unused (kept for the call shape: a uint16 depth is sent in its units and
-    the request's ``depth_scale`` says what they are).
+    ``image_encoding``: ``png`` (arrays PNG carries exactly are sent as PNG) or ``raw`` (every array
+    is sent as it is: nothing to encode here or decode there, the better choice on loopback and fast
+    links). Files and bytes are always sent as they are. ``depth_scale`` is unused (kept for the call
+    shape: a uint16 depth is sent in its units and the request's ``depth_scale`` says what they are).
     """
     out = {}
     for name, v in images.items():
         if v is None:
             continue
         x = _load(v, name)
-        out[name] = _encode_array(name, x) if isinstance(x, np.ndarray) else x
+        out[name] = _encode_array(name, x, image_encoding) if isinstance(x, np.ndarray) else x
     return out
+
+
+IMAGE_ENCODINGS = ("auto", "png", "raw")
+
+
+def is_local_target(target: str) -> bool:
+    """Whether a server address (``http://host:port``, ``host:port``, a gRPC target such as
+    ``dns:///host:port``, ``ipv4:127.0.0.1:50051`` or ``unix:/path``) names this machine:
+    ``localhost``, 127.0.0.0/8, ``::1`` or a Unix socket."""
+    import ipaddress
+    from urllib.parse import urlsplit
+
+    t = target.strip()
+    if t.startswith(("unix:", "unix-abstract:")):
+        return True
+    if "://" in t and not t.startswith("dns:"):
+        host = urlsplit(t).hostname or ""
+    else:
+        t = re.sub(r"^(dns:(//[^/]*)?/|ipv4:|ipv6:)", "", t).split(",")[0]
+        if t.startswith("["):
+            host = t[1:t.find("]")] if "]" in t else t[1:]
+        elif t.count(":") > 1:  # a bare IPv6 address
+            host = t
+        else:
+            host = t.rsplit(":", 1)[0] if ":" in t else t
+    host = host.lower().rstrip(".")
+    if host == "localhost" or host.endswith(".localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def resolve_image_encoding(image_encoding: str, target: str) -> str:
+    """``auto`` → ``raw`` for a server on this machine (PNG costs more time than its bytes save on
+    loopback), ``png`` for one across a network; ``png`` and ``raw`` as they are."""
+    if image_encoding not in IMAGE_ENCODINGS:
+        raise ValueError(f"image_encoding: expected one of {', '.join(IMAGE_ENCODINGS)}, got {image_encoding!r}")
+    if image_encoding == "auto":
+        return "raw" if is_local_target(target) else "png"
+    return image_encoding
 
 
 def _intrinsics(v: Any) -> dict[str, float]:
@@ -206,6 +257,20 @@ def _float_map(a: np.ndarray) -> np.ndarray:
     return a if a.dtype == np.float32 else a.astype(np.float32) / 255.0
 
 
+def add_client_timings(out: Any, t0: float, t_sent: float, t_back: float, t_done: float) -> Any:
+    """Add the client's side of one round trip to ``out.timings`` (seconds; ``time.perf_counter()`` marks):
+    ``client_encode`` (arrays → request body), ``client_decode`` (response → arrays), ``round_trip`` (all
+    of it) and ``wire`` (the time between sending and receiving that the server's ``total`` does not
+    cover: the bytes on the wire, HTTP/2 or HTTP framing, the reply's final serialisation)."""
+    tm = out.timings
+    tm["client_encode"] = t_sent - t0
+    tm["client_decode"] = t_done - t_back
+    tm["round_trip"] = t_done - t0
+    if "total" in tm:
+        tm["wire"] = max(0.0, (t_back - t_sent) - float(tm["total"]))
+    return out
+
+
 # --------------------------------------------------------------------------- protobuf
 def _pb():
     return _pb2
@@ -267,6 +332,25 @@ def build_score_request(images: dict[str, Union[bytes, np.ndarray]], options: di
     return req
 
 
+_DECODERS: Optional[Any] = None
+_DECODERS_LOCK = threading.Lock()
+
+
+def _side_by_side(jobs: dict[str, Callable[[], Any]]) -> dict[str, Any]:
+    """Run independent decoders in threads (PNG decoding releases the GIL: a reply's three maps in about
+    the time of the largest); one job runs here."""
+    global _DECODERS
+    if len(jobs) <= 1:
+        return {k: f() for k, f in jobs.items()}
+    with _DECODERS_LOCK:
+        if _DECODERS is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            _DECODERS = ThreadPoolExecutor(3, thread_name_prefix="rice-client-decode")
+    futures = {k: _DECODERS.submit(f) for k, f in jobs.items()}
+    return {k: f.result() for k, f in futures.items()}
+
+
 def _pb_image(img: Any) -> Optional[np.ndarray]:
     pb = _pb()
     if not img.data:
@@ -286,9 +370,9 @@ def output_from_message(msg: Any) -> RefineOutput:
         e = msg.error
         err = E.make_error(e.message, code=e.code, field=e.field or None, retry_after_s=e.retry_after_s or None,
                            type=e.type or None)
-    unc = _pb_image(msg.uncertainty)
-    cm = _pb_image(msg.contour_mean)
-    labels = _pb_image(msg.labels)
+    maps = _side_by_side({k: (lambda m=getattr(msg, k): _pb_image(m)) for k in ("labels", "uncertainty", "contour_mean")
+                          if getattr(msg, k).data})
+    unc, cm, labels = maps.get("uncertainty"), maps.get("contour_mean"), maps.get("labels")
     return RefineOutput(
         request_id=msg.request_id, labels=labels.astype(np.uint16) if labels is not None else None,
         uncertainty=_float_map(unc) if unc is not None else None,
@@ -314,14 +398,27 @@ def score_from_message(msg: Any) -> ScoreOutput:
         notes=list(msg.notes), timings=dict(msg.timings), model_version=msg.model_version)
 
 
+def _json_image(d: dict[str, Any], name: str) -> np.ndarray:
+    """One output image of a JSON reply (``{"encoding", "data", ...}``) as an array."""
+    raw = base64.b64decode(d["data"])
+    if d["encoding"] == "raw":
+        return np.frombuffer(raw, dtype="<f4").reshape(d["shape"]).astype(np.float32)
+    if name == "labels":
+        return decode_labels(raw, name)
+    return _float_map(decode_png(raw, name).astype(np.uint8))
+
+
 # --------------------------------------------------------------------------- REST
 class RestClient:
     """``POST /v1/refine`` and ``POST /v1/score`` over HTTP (httpx, one pooled connection)."""
 
     def __init__(self, base_url: str = "http://127.0.0.1:8080", *, api_key: Optional[str] = None,
-                 timeout_s: float = 120.0, verify: Any = True):
+                 timeout_s: float = 120.0, verify: Any = True, image_encoding: str = "auto"):
+        """``image_encoding``: how arrays are sent (:data:`IMAGE_ENCODINGS`): ``auto`` (default) sends them
+        raw to a server on this machine and as PNG to any other; ``png``; ``raw``."""
         import httpx
 
+        self.image_encoding = resolve_image_encoding(image_encoding, base_url)
         headers = {"X-API-Key": api_key} if api_key else {}
         if isinstance(verify, (str, Path)):  # a CA bundle / self-signed certificate file
             import ssl
@@ -343,12 +440,19 @@ class RestClient:
                body: str = "multipart", accept: str = "json", request_id: Optional[str] = None,
                **options: Any) -> RefineOutput:
         """``options``: intrinsics, depth_scale, params (dict or RefineParams), seed, deadline_ms, outputs,
-        float_encoding. ``body``: multipart | protobuf; ``accept``: json | protobuf | png."""
-        images = prepare_images(rgb=rgb, depth=depth, xyz=xyz, initial=initial, foreground=foreground)
+        float_encoding. ``body``: multipart | protobuf; ``accept``: json | protobuf | png.
+
+        The result's ``timings`` add the client's side of the round trip (:func:`add_client_timings`)."""
+        t0 = time.perf_counter()
+        images = prepare_images(rgb=rgb, depth=depth, xyz=xyz, initial=initial, foreground=foreground,
+                                image_encoding=self.image_encoding)
         opts = build_options(request_id=request_id, **options)
         accept_h = {"json": "application/json", "protobuf": "application/x-protobuf", "png": "image/png"}[accept]
-        r = self._post("/v1/refine", images, opts, lambda: build_request(images, opts), body, {"Accept": accept_h})
-        return self._parse(r, accept)
+        r = self._post("/v1/refine", images, opts, lambda: build_request(images, opts), body, {"Accept": accept_h},
+                       sent=(t_sent := []))
+        t_back = time.perf_counter()
+        out = self._parse(r, accept)
+        return add_client_timings(out, t0, t_sent[0] if t_sent else t0, t_back, time.perf_counter())
 
     def score(self, rgb: ImageInput, labels: ImageInput, depth: Optional[ImageInput] = None,
               xyz: Optional[ImageInput] = None, foreground: Optional[ImageInput] = None, *,
@@ -357,7 +461,8 @@ class RestClient:
               request_id: Optional[str] = None) -> ScoreOutput:
         """SGS-Net's quality estimate of ``labels`` (``POST /v1/score``). ``body``: multipart | protobuf;
         ``accept``: json | protobuf."""
-        images = prepare_images(rgb=rgb, depth=depth, xyz=xyz, labels=labels, foreground=foreground)
+        images = prepare_images(rgb=rgb, depth=depth, xyz=xyz, labels=labels, foreground=foreground,
+                                image_encoding=self.image_encoding)
         opts = build_score_options(intrinsics=intrinsics, depth_scale=depth_scale, min_size=min_size,
                                    deadline_ms=deadline_ms, request_id=request_id)
         accept_h = {"json": "application/json", "protobuf": "application/x-protobuf"}[accept]
@@ -385,9 +490,13 @@ class RestClient:
             raise E.ConnectionFailed(f"cannot reach {self.http.base_url}: {type(e).__name__}: {e}") from e
 
     def _post(self, path: str, images: dict[str, Union[bytes, np.ndarray]], opts: dict[str, Any],
-              message: Any, body: str, headers: dict[str, str]):
+              message: Any, body: str, headers: dict[str, str], sent: Optional[list[float]] = None):
+        """``sent``: gets the ``time.perf_counter()`` at which the body was ready to send."""
+        sent = [] if sent is None else sent
         if body == "protobuf":
-            return self._send("POST", path, content=message().SerializeToString(),
+            content = message().SerializeToString()
+            sent.append(time.perf_counter())
+            return self._send("POST", path, content=content,
                               headers={**headers, "Content-Type": "application/x-protobuf"})
         if body != "multipart":
             raise ValueError(f"body: expected multipart or protobuf, got {body!r}")
@@ -400,6 +509,7 @@ class RestClient:
                 files.append((name, (f"{name}.{'jpg' if kind == 'jpeg' else kind}", v,
                                      {"png": "image/png", "jpeg": "image/jpeg"}.get(kind, "application/octet-stream"))))
         files.append(("params", ("params.json", json.dumps(opts).encode(), "application/json")))
+        sent.append(time.perf_counter())
         return self._send("POST", path, files=files, headers=headers)
 
     @staticmethod
@@ -428,16 +538,8 @@ class RestClient:
                                 notes=json.loads(r.headers.get("x-rice-notes", "[]")),
                                 model_version=r.headers.get("x-rice-model-version", ""))
         d = r.json()
-        arrays = {}
-        for name in ("labels", "uncertainty", "contour_mean"):
-            if d.get(name):
-                raw = base64.b64decode(d[name]["data"])
-                if d[name]["encoding"] == "raw":
-                    arrays[name] = np.frombuffer(raw, dtype="<f4").reshape(d[name]["shape"]).astype(np.float32)
-                elif name == "labels":
-                    arrays[name] = decode_labels(raw, name)
-                else:
-                    arrays[name] = _float_map(decode_png(raw, name).astype(np.uint8))
+        arrays = _side_by_side({name: (lambda name=name: _json_image(d[name], name))
+                                for name in ("labels", "uncertainty", "contour_mean") if d.get(name)})
         return RefineOutput(request_id=d["request_id"], labels=arrays.get("labels"),
                             uncertainty=arrays.get("uncertainty"), contour_mean=arrays.get("contour_mean"),
                             objects=d["objects"], num_objects=d["num_objects"], score=d["score"], stats=d["stats"],
@@ -465,7 +567,10 @@ class GrpcClient:
     """``rice.v1.Refiner`` over gRPC (sync stubs): Refine, RefineStream, Score."""
 
     def __init__(self, target: str = "127.0.0.1:50051", *, api_key: Optional[str] = None,
-                 root_certificates: Optional[bytes] = None, tls: bool = False, max_message_bytes: int = 256 << 20):
+                 root_certificates: Optional[bytes] = None, tls: bool = False, max_message_bytes: int = 256 << 20,
+                 image_encoding: str = "auto"):
+        """``image_encoding``: how arrays are sent (:data:`IMAGE_ENCODINGS`): ``auto`` (default) sends them
+        raw to a server on this machine and as PNG to any other; ``png``; ``raw``."""
         import grpc
 
         from .proto import refiner_pb2_grpc as pb_grpc
@@ -477,6 +582,7 @@ class GrpcClient:
         else:
             self.channel = grpc.insecure_channel(target, options=opts)
         self.stub = pb_grpc.RefinerStub(self.channel)
+        self.image_encoding = resolve_image_encoding(image_encoding, target)
         self.metadata = (("x-api-key", api_key),) if api_key else ()
 
     def close(self) -> None:
@@ -491,22 +597,30 @@ class GrpcClient:
     @staticmethod
     def request(rgb: ImageInput, initial: ImageInput, depth: Optional[ImageInput] = None,
                 xyz: Optional[ImageInput] = None, foreground: Optional[ImageInput] = None, *,
-                request_id: Optional[str] = None, **options: Any):
-        """A ``rice.v1.RefineRequest`` (same arguments as :meth:`refine`)."""
-        images = prepare_images(rgb=rgb, depth=depth, xyz=xyz, initial=initial, foreground=foreground)
+                request_id: Optional[str] = None, image_encoding: str = "png", **options: Any):
+        """A ``rice.v1.RefineRequest`` (same arguments as :meth:`refine`; arrays as PNG unless
+        ``image_encoding="raw"``)."""
+        images = prepare_images(rgb=rgb, depth=depth, xyz=xyz, initial=initial, foreground=foreground,
+                                image_encoding=image_encoding)
         return build_request(images, build_options(request_id=request_id, **options))
 
     def refine(self, rgb: ImageInput, initial: ImageInput, depth: Optional[ImageInput] = None,
                xyz: Optional[ImageInput] = None, foreground: Optional[ImageInput] = None, *,
                timeout_s: Optional[float] = None, request_id: Optional[str] = None, **options: Any) -> RefineOutput:
-        """``timeout_s`` is the gRPC deadline (the server returns a partial result within it)."""
+        """``timeout_s`` is the gRPC deadline (the server returns a partial result within it). The result's
+        ``timings`` add the client's side of the round trip (:func:`add_client_timings`)."""
         import grpc
 
-        req = self.request(rgb, initial, depth, xyz, foreground, request_id=request_id, **options)
+        t0 = time.perf_counter()
+        req = self.request(rgb, initial, depth, xyz, foreground, request_id=request_id,
+                           image_encoding=self.image_encoding, **options)
+        t_sent = time.perf_counter()
         try:
-            return output_from_message(self.stub.Refine(req, timeout=timeout_s, metadata=self.metadata))
+            msg = self.stub.Refine(req, timeout=timeout_s, metadata=self.metadata)
         except grpc.RpcError as e:
             raise E.from_grpc(e) from None
+        t_back = time.perf_counter()
+        return add_client_timings(output_from_message(msg), t0, t_sent, t_back, time.perf_counter())
 
     def score(self, rgb: ImageInput, labels: ImageInput, depth: Optional[ImageInput] = None,
               xyz: Optional[ImageInput] = None, foreground: Optional[ImageInput] = None, *,
@@ -515,7 +629,8 @@ class GrpcClient:
         """SGS-Net's quality estimate of ``labels`` (``rice.v1.Refiner/Score``); ``timeout_s`` is the gRPC deadline."""
         import grpc
 
-        images = prepare_images(rgb=rgb, depth=depth, xyz=xyz, labels=labels, foreground=foreground)
+        images = prepare_images(rgb=rgb, depth=depth, xyz=xyz, labels=labels, foreground=foreground,
+                                image_encoding=self.image_encoding)
         req = build_score_request(images, build_score_options(intrinsics=intrinsics, depth_scale=depth_scale,
                                                               min_size=min_size, request_id=request_id))
         try:
@@ -533,7 +648,7 @@ class GrpcClient:
 
         def gen():
             for r in requests:
-                yield self.request(**r) if isinstance(r, dict) else r
+                yield self.request(**{"image_encoding": self.image_encoding, **r}) if isinstance(r, dict) else r
 
         try:
             for msg in self.stub.RefineStream(gen(), timeout=timeout_s, metadata=self.metadata):

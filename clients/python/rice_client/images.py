@@ -1,4 +1,4 @@
-"""Arrays ↔ bytes on the wire: PNG (Pillow) and ``.npy`` (numpy, never pickled).
+"""Arrays ↔ bytes on the wire: PNG (OpenCV when installed, else Pillow) and ``.npy`` (numpy, never pickled).
 
 Only what the client needs: encoding the arrays it sends (uint8 RGB, uint8/uint16 labels
 and depth) and decoding the PNGs the service returns (uint16 labels, uint8 float maps).
@@ -8,7 +8,7 @@ Files named by path are sent as their bytes, untouched; the server decodes them.
 from __future__ import annotations
 
 import io
-from typing import Union
+from typing import Any, Union
 
 import numpy as np
 
@@ -20,16 +20,40 @@ NPY_MAGIC = b"\x93NUMPY"
 COMPRESS_LEVEL = 1
 
 
-def encode_png(a: np.ndarray) -> bytes:
-    """uint8 H×W, uint8 H×W×3 (RGB) or uint16 H×W → PNG bytes."""
-    from PIL import Image
+def _cv2() -> Any:
+    """OpenCV when it is installed (it is not a requirement), else None."""
+    global _CV2
+    if _CV2 is False:
+        try:
+            import cv2
+        except ImportError:
+            cv2 = None
+        _CV2 = cv2
+    return _CV2
 
+
+_CV2: Any = False  # not looked up yet
+
+
+def encode_png(a: np.ndarray) -> bytes:
+    """uint8 H×W, uint8 H×W×3 (RGB) or uint16 H×W → PNG bytes (lossless).
+
+    With OpenCV installed its encoder is used (a 640×480 RGB frame: about 5 ms against Pillow's
+    23 ms on the project's machine, docs/performance.md); Pillow otherwise."""
     a = np.ascontiguousarray(a)
     ok = (a.dtype == np.uint8 and (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (3, 4)))) or \
          (a.dtype == np.uint16 and a.ndim == 2)
     if not ok or a.size == 0:
         raise ValueError(f"cannot encode a {a.dtype} array of shape {a.shape} as PNG "
                          "(uint8 H×W, uint8 H×W×3 or uint16 H×W)")
+    cv2 = _cv2()
+    if cv2 is not None:
+        bgr = a if a.ndim == 2 else a[..., [2, 1, 0, 3][:a.shape[2]]]  # OpenCV writes BGR(A)
+        done, buf = cv2.imencode(".png", np.ascontiguousarray(bgr))
+        if done:
+            return buf.tobytes()
+    from PIL import Image
+
     buf = io.BytesIO()
     Image.fromarray(a).save(buf, format="PNG", compress_level=COMPRESS_LEVEL)
     return buf.getvalue()
