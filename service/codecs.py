@@ -241,7 +241,7 @@ class DecodedRequest:
 
     request_id: str
     frame: Frame
-    initial: np.ndarray  # uint16 H×W
+    initial: Optional[np.ndarray]  # uint16 H×W; None: the worker's classical segmenter makes one
     foreground: Optional[np.ndarray]  # bool H×W
     params: RefineParams  # clamped to server limits; deadline_ms = what was requested (or None)
     outputs: tuple[str, ...] = DEFAULT_OUTPUTS
@@ -296,6 +296,7 @@ class Operation:
 
     name: str  # refine | score
     labels_field: str  # the image part with the labels: initial | labels
+    labels_required: bool  # score: yes; refine: no (the server segments the frame itself)
     image_fields: tuple[str, ...]
     options_model: type
     deadline_field: str  # the request field of the deadline (for the clamping note)
@@ -323,9 +324,11 @@ def _score_request(rid: str, frame: Frame, labels: np.ndarray, fg: Optional[np.n
 # RefineParams field → its path in a request (tree.margin, budget.max_nodes, seed): the engine names params.margin
 _PARAM_PATH = {s.name: s.name if s.wire == "top" else f"{s.wire}.{s.name}" for s in param_specs() if s.wire}
 
-REFINE = Operation("refine", "initial", IMAGE_FIELDS, OptionsIn, "budget.deadline_ms", ("json", "protobuf", "png"),
+REFINE = Operation("refine", "initial", False, IMAGE_FIELDS, OptionsIn, "budget.deadline_ms",
+                   ("json", "protobuf", "png"),
                    _refine_request, _PARAM_PATH)
-SCORE = Operation("score", "labels", SCORE_IMAGE_FIELDS, ScoreOptionsIn, "deadline_ms", ("json", "protobuf"),
+SCORE = Operation("score", "labels", True, SCORE_IMAGE_FIELDS, ScoreOptionsIn, "deadline_ms",
+                  ("json", "protobuf"),
                   _score_request, {})
 
 
@@ -353,7 +356,7 @@ def decode_request(blobs: dict[str, Blob], options: Any, settings: Settings, *, 
     op = operation_of(options)
     try:
         rid = new_request_id(request_id or options.request_id, "request_id" if request_id else prefix + "request_id")
-        frame, labels, fg = _decode_frame(blobs, options, settings, op.labels_field)
+        frame, labels, fg = _decode_frame(blobs, options, settings, op.labels_field, op.labels_required)
         return op.build(rid, frame, labels, fg, options, settings)
     except InputError as e:
         field = e.field
@@ -363,11 +366,14 @@ def decode_request(blobs: dict[str, Blob], options: Any, settings: Settings, *, 
         raise InvalidRequest(field, e.message) from None
 
 
-def _decode_frame(blobs: dict[str, Blob], opt: Any, s: Settings, labels_name: str
-                  ) -> tuple[Frame, np.ndarray, Optional[np.ndarray]]:
+def _decode_frame(blobs: dict[str, Blob], opt: Any, s: Settings, labels_name: str, labels_required: bool = True
+                  ) -> tuple[Frame, Optional[np.ndarray], Optional[np.ndarray]]:
     """(frame, labels uint16 H×W, foreground bool H×W or None) from the image blobs; ``labels_name``
-    is the labels part (``initial`` for refine, ``labels`` for score)."""
+    is the labels part (``initial`` for refine, ``labels`` for score); labels None when they are not
+    required and not sent (a part without bytes is refused either way)."""
     for name in ("rgb", labels_name):
+        if name == labels_name and not labels_required and name not in blobs:
+            continue
         if name not in blobs or not len(blobs[name].data):
             raise InvalidRequest(name, "required")
     if "depth" not in blobs and "xyz" not in blobs:
@@ -390,14 +396,16 @@ def _decode_frame(blobs: dict[str, Blob], opt: Any, s: Settings, labels_name: st
     xyz = _decode_xyz(blobs["xyz"], s.max_image_pixels) if "xyz" in blobs else None
     intr = Intrinsics(**opt.intrinsics.model_dump()) if opt.intrinsics is not None else None
     frame = Frame(rgb=rgb, depth=depth, xyz=xyz, intrinsics=intr)
+    fg = None
+    if "foreground" in blobs:
+        fg = _decode_labels(blobs["foreground"], "foreground", hw, s.max_image_pixels) > 0
+    if labels_name not in blobs:
+        return frame, None, fg
     labels = _decode_labels(blobs[labels_name], labels_name, hw, s.max_image_pixels)
     n_obj = int(np.count_nonzero(np.bincount(labels.ravel())[1:]))
     if n_obj > s.max_objects:
         raise InvalidRequest(labels_name, f"{n_obj} objects exceed the server limit max_objects={s.max_objects}",
                              http_status=422)
-    fg = None
-    if "foreground" in blobs:
-        fg = _decode_labels(blobs["foreground"], "foreground", hw, s.max_image_pixels) > 0
     return frame, labels, fg
 
 

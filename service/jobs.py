@@ -25,7 +25,7 @@ class RefineJob:
 
     kind: ClassVar[str] = "refine"
     frame: Frame
-    initial: np.ndarray  # uint16 H×W
+    initial: Optional[np.ndarray]  # uint16 H×W; None: made here by the classical segmenter (segment_initial)
     foreground: Optional[np.ndarray]  # bool H×W
     params: RefineParams
     request_id: str = ""
@@ -43,15 +43,35 @@ class RefineJob:
                                    engine_deadline=engine_deadline)
 
     def run(self, engine: Any, should_stop: Optional[Callable[[], bool]] = None) -> RefineResult:
+        initial, segment_s = self.initial, None
+        if initial is None:  # before the deadline is read: the segmentation spends the engine's time
+            t = time.perf_counter()
+            initial = segment_initial(self.frame, self.foreground, self.params.seed)
+            segment_s = time.perf_counter() - t
         params = self.params
         if self.engine_deadline is not None:  # the time the job spent reaching this process is not the engine's
             left_ms = (self.engine_deadline - time.monotonic()) * 1000.0
             params = dataclasses.replace(params, deadline_ms=max(1.0, left_ms))
         kw = {} if should_stop is None else {"should_stop": should_stop}
-        result = engine.refine(self.frame, self.initial, self.foreground, params, **kw)
+        result = engine.refine(self.frame, initial, self.foreground, params, **kw)
         if getattr(result, "doubt_map", None) is not None:  # in the uncertainty map already; no reply carries it
             result = dataclasses.replace(result, doubt_map=None)  # (1.2 MB less through the pipe at 640×480)
+        if segment_s is not None:
+            n = int(np.count_nonzero(np.bincount(initial.ravel())[1:]))
+            timings = {"initial_segmentation": segment_s, **result.timings}
+            timings["total"] = timings.get("total", 0.0) + segment_s  # the engine's work: it counts as the engine's
+            result = dataclasses.replace(result, timings=timings, notes=[
+                f"initial: none sent; the server's classical segmenter (rice_engine.initial.segment) made {n} "
+                f"segments in {segment_s * 1000:.0f} ms", *result.notes])
         return result
+
+
+def segment_initial(frame: Frame, foreground: Optional[np.ndarray], seed: Optional[int]) -> np.ndarray:
+    """The classical segmenter's labels of ``frame`` (uint16 H×W): what a refine without an ``initial``
+    refines. Imported here, in the worker, so that the API process never loads it."""
+    from rice_engine.initial import segment
+
+    return segment(frame, foreground=foreground, seed=int(seed or 0)).astype(np.uint16)
 
 
 @dataclass

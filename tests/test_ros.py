@@ -330,15 +330,19 @@ def test_node_publishes_what_the_grpc_client_gets_demo_frame_and_service(engine_
     assert node.alive()
 
 
-def test_node_on_a_real_ycbv_frame_bgr8_metres_and_no_initial(engine_server, node_factory, ycbv_root) -> None:
-    """No initial topic: the node segments with the bundled classical segmenter and refines that; 32FC1 depth,
-    bgr8 colour (what many drivers publish)."""
+@pytest.mark.parametrize("segmenter", ["local", "service"])
+def test_node_on_a_real_ycbv_frame_bgr8_metres_and_no_initial(engine_server, node_factory, ycbv_root,
+                                                              segmenter) -> None:
+    """No initial topic: the bundled classical segmenter makes the initial segmentation, in the node
+    (``~segmenter:=local``) or in the service's worker (``service``: the request carries no initial), and the
+    service refines it; 32FC1 depth, bgr8 colour (what many drivers publish). Either way the same answer."""
     from rice_engine.initial import segment
     from rice_engine.types import Frame, Intrinsics
 
     f = ycbv_frame(ycbv_root)
-    node = node_factory("rice_ycbv", "/cam_ycbv", {"target": engine_server.grpc, "seed": 0, "deadline_ms": 100000,
-                                                   "tree": SMALL})
+    node = node_factory(f"rice_ycbv_{segmenter}", f"/cam_ycbv_{segmenter}",
+                        {"target": engine_server.grpc, "seed": 0, "deadline_ms": 100000, "tree": SMALL,
+                         "segmenter": segmenter})
     stamp = rospy.Time(2000, 5)
     node.publish(f["rgb"], C.depth_fields(f["depth_m"], "32FC1"), f["intrinsics"], stamp, rgb_encoding="bgr8",
                  frame_id="ycbv")

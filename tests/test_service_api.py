@@ -192,7 +192,7 @@ BAD = [
     ("negative_min_cut_step", {}, {"tree": {"min_cut_step": -0.01}}, 400, "params.tree.min_cut_step"),
     ("unknown_param", {}, {"colour": "blue"}, 400, "params.colour"),
     ("params_not_json", dict(params=(None, "{nope", "application/json")), None, 400, "params"),
-    ("missing_initial", dict(initial=None), None, 400, "initial"),
+    ("empty_initial", dict(initial=("i.png", b"", "image/png")), None, 400, "initial"),  # none at all: segmented
     ("missing_depth", dict(depth=None), None, 400, "depth"),
     ("unknown_part", dict(extra=("x.png", b"x", "image/png")), None, 400, "extra"),
     ("png_bomb", dict(rgb=("rgb.png", _png_bomb(), "image/png")), None, 413, "rgb"),

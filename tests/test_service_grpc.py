@@ -99,7 +99,7 @@ def test_stream_in_order_with_per_frame_errors(stub, frame) -> None:
 
 @pytest.mark.parametrize("mutate,field", [
     (lambda r: setattr(r.rgb, "data", b"\x89PNG\r\n\x1a\nbroken"), "rgb"),
-    (lambda r: r.ClearField("initial"), "initial"),
+    (lambda r: r.initial.CopyFrom(pb.Image(encoding=pb.Image.PNG, data=b"")), "initial"),  # unset: segmented
     (lambda r: r.ClearField("intrinsics"), "intrinsics"),
     (lambda r: r.depth.CopyFrom(pb.Image(encoding=pb.Image.RAW, dtype=pb.Image.FLOAT32, shape=[120, 160],
                                          data=b"\0" * 100)), "depth"),
@@ -113,7 +113,7 @@ def test_stream_in_order_with_per_frame_errors(stub, frame) -> None:
     (lambda r: setattr(r.tree, "min_cut_step", 2.0), "tree.min_cut_step"),
     (lambda r: setattr(r, "request_id", "bad id with spaces"), "request_id"),
     (lambda r: r.foreground.CopyFrom(pb.Image(encoding=pb.Image.PNG, data=b"\0" * (MAX_PAYLOAD + 10))), "payload"),
-], ids=["corrupt_rgb", "no_initial", "no_intrinsics", "raw_size", "raw_dtype", "deadline", "ops", "margin",
+], ids=["corrupt_rgb", "empty_initial", "no_intrinsics", "raw_size", "raw_dtype", "deadline", "ops", "margin",
         "add_margin", "delete_margin", "min_cut_step", "request_id", "oversize"])
 def test_invalid_argument_names_the_field(stub, server, frame, mutate, field) -> None:
     pool = server.server.pool

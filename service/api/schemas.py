@@ -107,7 +107,8 @@ REFINE_OPENAPI = {
     "requestBody": {
         "required": True,
         "content": {
-            "multipart/form-data": _multipart("initial", "uint8/uint16 label PNG", ["rgb", "initial"],
+            "multipart/form-data": _multipart("initial", "uint8/uint16 label PNG; without it the server's classical "
+                                              "segmenter makes one", ["rgb"],
                                               codecs.PARAMS_EXAMPLE, "RefineOptions"),
             PROTOBUF: {"schema": {"type": "string", "format": "binary",
                                   "description": "a serialized rice.v1.RefineRequest"}},

@@ -435,11 +435,12 @@ class RestClient:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
-    def refine(self, rgb: ImageInput, initial: ImageInput, depth: Optional[ImageInput] = None,
+    def refine(self, rgb: ImageInput, initial: Optional[ImageInput] = None, depth: Optional[ImageInput] = None,
                xyz: Optional[ImageInput] = None, foreground: Optional[ImageInput] = None, *,
                body: str = "multipart", accept: str = "json", request_id: Optional[str] = None,
                **options: Any) -> RefineOutput:
-        """``options``: intrinsics, depth_scale, params (dict or RefineParams), seed, deadline_ms, outputs,
+        """``initial``: the segmentation to refine; None: the server's classical segmenter makes one.
+        ``options``: intrinsics, depth_scale, params (dict or RefineParams), seed, deadline_ms, outputs,
         float_encoding. ``body``: multipart | protobuf; ``accept``: json | protobuf | png.
 
         The result's ``timings`` add the client's side of the round trip (:func:`add_client_timings`)."""
@@ -595,7 +596,7 @@ class GrpcClient:
         self.close()
 
     @staticmethod
-    def request(rgb: ImageInput, initial: ImageInput, depth: Optional[ImageInput] = None,
+    def request(rgb: ImageInput, initial: Optional[ImageInput] = None, depth: Optional[ImageInput] = None,
                 xyz: Optional[ImageInput] = None, foreground: Optional[ImageInput] = None, *,
                 request_id: Optional[str] = None, image_encoding: str = "png", **options: Any):
         """A ``rice.v1.RefineRequest`` (same arguments as :meth:`refine`; arrays as PNG unless
@@ -604,7 +605,7 @@ class GrpcClient:
                                 image_encoding=image_encoding)
         return build_request(images, build_options(request_id=request_id, **options))
 
-    def refine(self, rgb: ImageInput, initial: ImageInput, depth: Optional[ImageInput] = None,
+    def refine(self, rgb: ImageInput, initial: Optional[ImageInput] = None, depth: Optional[ImageInput] = None,
                xyz: Optional[ImageInput] = None, foreground: Optional[ImageInput] = None, *,
                timeout_s: Optional[float] = None, request_id: Optional[str] = None, **options: Any) -> RefineOutput:
         """``timeout_s`` is the gRPC deadline (the server returns a partial result within it). The result's

@@ -27,7 +27,9 @@ router = APIRouter(tags=["refine"])
                         503: {**ERR, "description": "no healthy worker, or shutting down; retry (elsewhere)"},
                         504: {**ERR, "description": "the deadline passed before any result existed"}})
 async def refine(request: Request, settings: SettingsDep, core: CoreDep):
-    """Multipart: parts `rgb`, `depth` (or `xyz`), `initial`, optional `foreground`, and a JSON `params`
+    """Multipart: parts `rgb`, `depth` (or `xyz`), `initial` (optional: without it the server's classical
+    segmenter makes the initial segmentation, see `notes` and `timings.initial_segmentation`), optional
+    `foreground`, and a JSON `params`
     part (intrinsics, depth_scale, tree, budget, seed, outputs). Protobuf: a `rice.v1.RefineRequest`.
     Budgets above the server limits are clamped (see `notes`); images over `max_image_pixels`, bodies over
     `max_payload_bytes` and labels with more than `max_objects` objects are refused. An all-zero `initial`
