@@ -27,6 +27,16 @@ from .nets.model import RiceNets
 from .nets.roi import roi_crop_multilevel, to_device
 
 
+# a chunk's cost varies between two of one search (measured with another CPU-heavy process beside the
+# engine, like tree.DEADLINE_SAFETY): under a limit a chunk starts only when 1.5 × the longest so far fits
+CHUNK_SAFETY = 1.5
+
+
+class DeadlineReached(Exception):
+    """The encoder's next chunk would end past its ``stop_at``: the call is abandoned and nothing of it is
+    stored (the cache stays as it was before the call)."""
+
+
 @dataclass
 class Entry:
     delete: torch.Tensor  # [Dd] DeleteNet embedding, on the encoder's device
@@ -138,6 +148,10 @@ class FrameEncoder:
         self.net_time = 0.0
         self.timers: dict[str, float] = {}  # seconds per named stage (split sampling, SGS-Net, ...)
         self.crops_encoded = 0
+        # stop_at: a time.perf_counter() no chunk may end past (None: no limit); the search sets it to its
+        # deadline, so that a large expansion stops part-way instead of overrunning by its whole length
+        self.stop_at: Optional[float] = None
+        self._chunk_s = {False: 0.0, True: 0.0}  # the longest chunk so far: encoder only / with SplitNet
         t = time.perf_counter()
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).to(device=device, dtype=torch.float32)
@@ -184,9 +198,13 @@ class FrameEncoder:
         with torch.inference_mode():
             for start in range(0, len(items), self.chunk):
                 part = list(items[start:start + self.chunk])
+                need_split = any(it.need_split for it in part)
+                t_chunk = time.perf_counter()
+                if self.stop_at is not None and t_chunk + CHUNK_SAFETY * self._chunk_estimate(need_split) >= self.stop_at:
+                    self.net_time += t_chunk - t
+                    raise DeadlineReached(f"{len(items) - start} crops left at the deadline")
                 feat, xyz, msk = crop_tensors(self.features, self.xyz, part, self.hw, self.cfg.crop,
                                               self.offsets, pad_to=self.chunk)
-                need_split = any(it.need_split for it in part)
                 res = self.nets.encode(feat, xyz, msk, need_split=need_split, keep_pooled=self.keep_pooled)
                 # the SplitNet maps go to the host (split sampling is numpy); the embeddings stay on
                 # the device for DeleteNet and SGS-Net (on the CPU that is where they are anyway)
@@ -197,10 +215,16 @@ class FrameEncoder:
                     split = (prob[i] * it.mask).astype(np.float32) if (prob is not None and it.need_split) else None
                     pooled = tuple(f[i] for f in res["pooled"]) if self.keep_pooled else None
                     out.append(Entry(dele[i], sgs[i], split, it.box, pooled))
+                # (the device may still be working on it: on a GPU without sync_timers this is the launch)
+                self._chunk_s[need_split] = max(self._chunk_s[need_split], time.perf_counter() - t_chunk)
             self._sync()
         self.net_time += time.perf_counter() - t
         self.crops_encoded += len(items)
         return out
+
+    def _chunk_estimate(self, need_split: bool) -> float:
+        """The longest chunk of this kind so far (a decoder chunk: at least the longest encoder-only one)."""
+        return max(self._chunk_s[need_split], self._chunk_s[False])
 
     def ensure(self, items: Sequence[Union[Item, Request]], scratch: Optional[dict] = None,
                spare: Optional[Callable[[], Iterable[Sequence[Union[Item, Request]]]]] = None) -> dict[object, Entry]:

@@ -23,6 +23,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
+from .encoding import DeadlineReached
 from .graph import SegGraph
 from .ops.graph_ops import OpContext, Proposals
 from .types import RefineParams, TreeStats
@@ -121,7 +122,20 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     scored: the tree is the unscored root (score 0), flagged partial. No leaf expansion starts that
     would end past the deadline, judged by the longest one so far (before the first: the larger of
     the root's scoring, work of the same kind, and ``expansion_estimate_s``, the caller's history),
-    with ``post_s_per_graph`` × the graphs the tree then holds left for the work after the search."""
+    with ``post_s_per_graph`` × the graphs the tree then holds left for the work after the search.
+    Within an expansion the encoder stops before a chunk of crops that would end past that point
+    (``FrameEncoder.stop_at``): the expansion is dropped, as if it had not started."""
+    enc = ctx.enc
+    try:
+        return _search(ctx, root, rng, deadline, clock, should_stop, root_estimate_s, expansion_estimate_s,
+                       post_s_per_graph)
+    finally:
+        enc.stop_at = None
+
+
+def _search(ctx: OpContext, root: SegGraph, rng: np.random.Generator, deadline: Optional[float],
+            clock: Callable[[], float], should_stop: Optional[Callable[[], bool]], root_estimate_s: float,
+            expansion_estimate_s: float, post_s_per_graph: float) -> SampleTree:
     p: RefineParams = ctx.params
     enc = ctx.enc
     stats = TreeStats()
@@ -133,7 +147,13 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     t_root = clock()
     if use_sgs and deadline is not None and t_root + DEADLINE_SAFETY * root_estimate_s >= deadline:
         return unscored_root(root, enc.hits, enc.misses)
-    root_score = score_graphs(ctx, [root], [enc.new_scope()])[0] if use_sgs else 0.0
+    guard = deadline is not None and clock is time.perf_counter  # the encoder's clock: only then comparable
+    if guard:
+        enc.stop_at = deadline - post_s_per_graph
+    try:
+        root_score = score_graphs(ctx, [root], [enc.new_scope()])[0] if use_sgs else 0.0
+    except DeadlineReached:
+        return unscored_root(root, enc.hits, enc.misses)
     t_root = clock() - t_root
     tree = SampleTree([TreeNode(root, root_score, None, "root", 0)], stats, root_s=t_root if use_sgs else 0.0)
     total_nodes, total_edges = root.num_nodes, root.num_edges
@@ -166,50 +186,17 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
                 tree.partial = True
                 stop = True
                 break
-            g = leaf.graph
-            scope = enc.new_scope()
-            props: dict[str, Proposals] = {}
-            available = list(ops)
-            if paper_style:  # the reference runs every SO-Net on every expanded leaf
-                props = {op: ctx.proposals(op, g, scope) for op in available}
-            children: list[tuple[str, SegGraph]] = []
-            seen = {g.keyset}
-            for _b in range(p.branch):
-                child = None
-                while available and child is None:
-                    op = available[int(rng.integers(len(available)))]
-                    if op not in props:
-                        props[op] = ctx.proposals(op, g, scope)
-                    if not props[op].available(p.threshold):
-                        available.remove(op)
-                        continue
-                    child = ctx.make_child(g, props[op], rng)
-                    if child is None:
-                        available.remove(op)
-                if child is None:
-                    break
-                if paper_style:  # the reference rebuilds every child from scratch, neighbour search included
-                    child = SegGraph(child.masks, child.hw, child.edge_distance)
-                if child.keyset in seen or child.keyset in rejected:  # parent, sibling, or known reject
-                    stats.failed += 1
-                    continue
-                seen.add(child.keyset)
-                children.append((op, child))
-            if not children:
+            if guard:
+                enc.stop_at = deadline - after
+            try:
+                children = _expand(ctx, tree, leaf, ops, rejected, rng, _k, paper_style)
+            except DeadlineReached:  # part-way: this leaf's children are dropped, the tree is as before it
+                tree.partial = True
+                stop = True
+                break
+            if children is None:
                 continue
-            stats.expansions += 1
-            if use_sgs:
-                graphs = [c for _, c in children]
-                if paper_style:  # ... and scores the parent again in each comparison (the same score).
-                    # A call of its own: the children's batch has the same make-up in both modes, so
-                    # their scores are the same bit for bit (a GEMM's rounding depends on its rows)
-                    score_graphs(ctx, [g], [enc.new_scope()], expandable=False)
-                # children of the last iteration are never expanded: nothing to prepare for them
-                scores = score_graphs(ctx, graphs, [enc.new_scope() for _ in graphs],
-                                      expandable=_k < p.iterations - 1)
-            else:
-                scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
-            for (op, child), s in zip(children, scores):
+            for (op, child), s in children:
                 if use_sgs and not s > leaf.score + p.margin_for(op):
                     stats.rejected += 1
                     rejected.add(child.keyset)
@@ -232,6 +219,59 @@ def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,
     tree.expansion_s = float(np.median([t for t, _ in measured])) if measured else 0.0
     _finish_stats(tree, total_nodes, total_edges, enc)
     return tree
+
+
+def _expand(ctx: OpContext, tree: SampleTree, leaf: TreeNode, ops: list[str], rejected: set[frozenset],
+            rng: np.random.Generator, k: int, paper_style: bool) -> Optional[list[tuple[tuple[str, SegGraph], float]]]:
+    """One leaf's expansion: up to B children, one random op each, and their SGS-Net scores
+    (``((op, child), score)``); None when no op made a new child. Raises DeadlineReached (from the encoder)."""
+    p: RefineParams = ctx.params
+    enc = ctx.enc
+    stats = tree.stats
+    use_sgs = p.use_sgs
+    g = leaf.graph
+    scope = enc.new_scope()
+    props: dict[str, Proposals] = {}
+    available = list(ops)
+    if paper_style:  # the reference runs every SO-Net on every expanded leaf
+        props = {op: ctx.proposals(op, g, scope) for op in available}
+    children: list[tuple[str, SegGraph]] = []
+    seen = {g.keyset}
+    for _b in range(p.branch):
+        child = None
+        while available and child is None:
+            op = available[int(rng.integers(len(available)))]
+            if op not in props:
+                props[op] = ctx.proposals(op, g, scope)
+            if not props[op].available(p.threshold):
+                available.remove(op)
+                continue
+            child = ctx.make_child(g, props[op], rng)
+            if child is None:
+                available.remove(op)
+        if child is None:
+            break
+        if paper_style:  # the reference rebuilds every child from scratch, neighbour search included
+            child = SegGraph(child.masks, child.hw, child.edge_distance)
+        if child.keyset in seen or child.keyset in rejected:  # parent, sibling, or known reject
+            stats.failed += 1
+            continue
+        seen.add(child.keyset)
+        children.append((op, child))
+    if not children:
+        return None
+    if use_sgs:
+        graphs = [c for _, c in children]
+        if paper_style:  # ... and scores the parent again in each comparison (the same score).
+            # A call of its own: the children's batch has the same make-up in both modes, so
+            # their scores are the same bit for bit (a GEMM's rounding depends on its rows)
+            score_graphs(ctx, [g], [enc.new_scope()], expandable=False)
+        # children of the last iteration are never expanded: nothing to prepare for them
+        scores = score_graphs(ctx, graphs, [enc.new_scope() for _ in graphs], expandable=k < p.iterations - 1)
+    else:
+        scores = [0.0] * len(children)  # ablation: every child kept, the last one is returned
+    stats.expansions += 1
+    return list(zip(children, scores))
 
 
 def unscored_root(root: SegGraph, cache_hits: int = 0, cache_misses: int = 0) -> SampleTree:

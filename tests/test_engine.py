@@ -767,3 +767,66 @@ def test_masks_outside_a_given_foreground_are_dropped_as_background(refiner, sce
     assert len(refiner.refine(frame, gt, params=RefineParams(**p)).objects) == 3
     with pytest.raises(InputError, match="foreground_gate"):
         RefineParams(foreground_gate=1.5)
+
+
+def test_the_encoder_refuses_a_chunk_that_would_end_past_stop_at_and_keeps_its_cache(refiner, scene):
+    from rice_engine.encoding import DeadlineReached
+
+    frame, gt = scene
+    g = SegGraph.from_labels(gt, SMALL["min_size"])
+    enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"), chunk=2)
+    first = enc.graph_items(g)[:2]  # one chunk: times a chunk
+    enc.ensure(first)
+    kept = dict(enc.entries)
+    enc.stop_at = time.perf_counter() + 0.5 * enc._chunk_estimate(False)  # less than one chunk is left
+    with pytest.raises(DeadlineReached):
+        enc.ensure(enc.graph_items(g))
+    assert enc.entries.keys() == kept.keys(), "an abandoned call stored something"
+    enc.stop_at = time.perf_counter() + 60.0  # room enough: the same call completes
+    store = enc.ensure(enc.graph_items(g))
+    fresh = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"), chunk=2)
+    ref = fresh.ensure(fresh.graph_items(g))
+    assert set(store) == set(ref) and all(torch.equal(store[k].sgs, ref[k].sgs) for k in ref)
+
+
+def test_a_search_stopped_inside_an_expansion_keeps_the_tree_it_had(refiner, scene, monkeypatch):
+    """The encoder gives up inside the third expansion: the tree is the one after two expansions,
+    flagged partial, and its nodes are the full search's first ones (same graphs, same scores)."""
+    from rice_engine import tree as tree_module
+    from rice_engine.encoding import DeadlineReached
+
+    frame, gt = scene
+    initial = np.where(gt == 2, 1, gt)  # two boxes merged: something to split
+    params = RefineParams(seed=0, iterations=3, branch=2, threshold=0.0, margin=-1.0, **SMALL)
+    real_expand = tree_module._expand
+
+    def search(fail_after=None):
+        enc = FrameEncoder(refiner.nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
+        done = {"expansions": 0}
+        real_run = enc._run
+
+        def run(items):  # the encoder's chunk guard, forced: it fires once `fail_after` expansions are done
+            if fail_after is not None and done["expansions"] >= fail_after:
+                raise DeadlineReached("test")
+            return real_run(items)
+
+        def expand(*a, **kw):
+            out = real_expand(*a, **kw)
+            done["expansions"] += out is not None
+            return out
+
+        enc._run = run
+        monkeypatch.setattr(tree_module, "_expand", expand)
+        root = SegGraph.from_labels(initial, SMALL["min_size"])
+        tree = tree_module.build_tree(OpContext(enc, params, gt > 0), root, np.random.default_rng(0),
+                                      deadline=time.perf_counter() + 600)
+        return tree, enc
+
+    full, _ = search()
+    assert full.stats.expansions >= 3 and not full.partial, "the scene must allow three expansions"
+    cut, enc = search(fail_after=2)
+    assert cut.partial and cut.stats.expansions == 2
+    assert enc.stop_at is None  # the search leaves the encoder without a limit
+    assert 1 < len(cut.nodes) < len(full.nodes)
+    for a, b in zip(cut.nodes, full.nodes):
+        assert a.graph.keyset == b.graph.keyset and a.score == b.score
