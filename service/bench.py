@@ -143,7 +143,10 @@ def ref_python(ref: str, log=print) -> tuple[Path, str]:
             subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(tree), sha], check=True,
                            capture_output=True)
         log(f"installing {sha[:12]} there (`make install`, a few minutes once)")
-        subprocess.run(["make", "-C", str(tree), "install"], check=True, stdout=subprocess.DEVNULL)
+        done = subprocess.run(["make", "-C", str(tree), "install"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"--compare {ref}: `make install` in {tree} failed:\n{done.stderr[-4000:]}")
     return py, f"{ref} ({sha[:12]})"
 
 

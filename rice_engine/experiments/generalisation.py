@@ -41,6 +41,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "shipped+surface": {"min_cut_step": 0.01},  # the checkpoint's rules with the surface check
     "shipped+merges": {"merge_margin": 0.05},  # the checkpoint's rules, merges judged like splits (not 0.2)
     "shipped+merges0.1": {"merge_margin": 0.1},  # ... merges at half the checkpoint's merge margin
+    "shipped+merges0.2": {"merge_margin": 0.2},  # the merge margin shipped before 2026-12-20
     "paper": {**_PAPER, "min_cut_step": 0.0},  # the paper's rule, never fitted here
     "paper+surface+adds": {**_PAPER, "add_margin": 0.0, "min_cut_step": 0.01},  # ... with adds on the estimate
 }
