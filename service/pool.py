@@ -409,7 +409,8 @@ class WorkerPool:
     def _worker_cfg(self, device: str) -> dict[str, Any]:
         s = self.settings
         return {"engine": s.engine, "weights": s.weights, "threads": s.threads_for(device, len(self._slots)),
-                "heartbeat_interval_s": s.heartbeat_interval_s, "log_level": s.log_level, "log_format": s.log_format}
+                "heartbeat_interval_s": s.heartbeat_interval_s, "log_level": s.log_level, "log_format": s.log_format,
+                "thread_governor": s.thread_governor and device == "cpu"}
 
     def _spawn(self, slot: int) -> None:
         self._restarting.pop(slot, None)

@@ -34,6 +34,7 @@ import inspect
 import logging
 import os
 import queue
+import resource
 import signal
 import threading
 import time
@@ -42,6 +43,7 @@ from multiprocessing.connection import Connection
 from typing import Any, Optional
 
 from .jobs import Job
+from .thread_governor import ThreadGovernor
 from .transport import recv_msg, send_msg
 
 log = logging.getLogger("rice.worker")
@@ -116,6 +118,12 @@ def is_sticky_cuda_error(e: BaseException) -> bool:
 def _set_threads(n: int) -> None:
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(n)
+
+
+def _cpu_s() -> float:
+    """This process's CPU seconds so far (all its threads)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def _torch_after_load(n: int) -> None:
@@ -228,6 +236,9 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
                          "threads": int(cfg.get("threads", 1)), "cancellable": accepts_stop}))
     log.info("worker ready", extra={"load_s": round(load_s, 3), "warm_up_s": round(warm_s, 3), "bound_device": bound})
 
+    governor = None
+    if cfg.get("thread_governor") and int(cfg.get("threads", 1)) > 1:
+        governor = ThreadGovernor(int(cfg.get("threads", 1)), _torch_after_load)
     jobs: "queue.Queue[Optional[tuple[int, Job]]]" = queue.Queue()
     cancelled: set[int] = set()
     lock = threading.Lock()
@@ -259,6 +270,7 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
         state["job"] = job_id
         should_stop = (lambda jid=job_id: jid in cancelled) if accepts_stop else None
         started_at = time.monotonic()  # the pool measures the way here from its dispatch
+        cpu0 = _cpu_s()
         t = time.perf_counter()
         reply = None
         try:
@@ -278,8 +290,14 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
             cancelled.discard(job_id)
         if reply[0] == "result":
             reply[2]["sent_at"] = time.monotonic()  # the pool measures the way back from here
+        run_s = time.perf_counter() - t
         chan.send(reply)
         reply = None
+        if governor is not None and kind is None:
+            changed = governor.observe(run_s, _cpu_s() - cpu0)
+            if changed is not None:
+                log.info("torch threads changed: the cores are shared" if changed == 1 else
+                         "torch threads restored: trying the full team again", extra={"threads": changed})
         if kind != "fatal":
             tidy_heap()  # after the answer, so the request does not wait for it
         if kind == "fatal":

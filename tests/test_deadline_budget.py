@@ -113,10 +113,10 @@ LONG_SEARCH = {"iterations": 10, "threshold": 0.0, "margin": -1.0, "merge_margin
                "add_margin": -1.0, "max_nodes": 2000, "max_edges": 10000}
 
 
-# Slow, and not yet reliable (#26 stays open): with a CPU hog beside it on a 2-core machine the 0.3 and
-# 0.6 s cases pass, but the 2 s case overran by 0.1–0.5 s in 3 of 3 runs (2026-12-20, AMD EPYC): late
-# in a large search one expansion costs several times the costliest one before it.
-@pytest.mark.slow
+# Reliable since 2026-12-24 (AMD EPYC, 6 of 6 runs of the three cases, with the hog and with a second
+# CPU-bound process beside it): the worker's thread governor drops to one torch thread once the cores
+# are shared (two OpenMP threads beside a busy process made single network calls up to 10× slower), and
+# the encoder stops a large expansion part-way instead of overrunning by its whole length.
 @pytest.mark.parametrize("deadline_s", [0.3, 0.6, 2.0])
 def test_real_engine_answers_before_the_deadline(real_server, cpu_hog, deadline_s):
     frame, _, initial = read_frame(DEMO)
