@@ -31,7 +31,7 @@ CASES = {
     "merge": (0.625, False),  # > 0.5 + merge_margin (it would be a tie under the split margin)
     "delete": (0.75, True),  # ≤ 0.5 + delete_margin (it would lose under the margin)
     "add": (0.7, True),  # ≤ 0.5 + add_margin
-    "splitnet": (0.6, True),
+    "splitnet": (0.45, True),  # below the truth: the one strict win (SGS-Net scores the truth higher)
     "merge-splitnet": (0.6, False),  # > 0.5625
     "deletenet": (0.9, False),  # > 0.875
     "add-deletenet": (0.75, True),  # = 0.5 + add_margin
@@ -124,14 +124,17 @@ def test_prefers_truth_pairs_and_win_rule(refiner, staged):
         assert k["median_gap"] == pytest.approx(score - TRUTH), kind
     assert r["improving_proposals"] == {"splitnet": 0, "merge-splitnet": 0, "deletenet": 0, "add-deletenet": 1}
     n_wins = sum(w for _, w in CASES.values())
-    assert r["overall"] == {"pairs": 8, "truth_wins": pytest.approx(n_wins / 8)}
+    assert r["overall"] == {"pairs": 8, "truth_wins": pytest.approx(n_wins / 8), "truth_wins_strict": 1 / 8}
+    assert {k: v["truth_wins_strict"] for k, v in r["kinds"].items()} == {k: float(k == "splitnet") for k in CASES}
+    assert set(r["groups"]) == {"f"} and r["groups"]["f"]["overall"] == r["overall"]
     assert r["mistakes_overall"] == {"pairs": 4, "truth_wins": pytest.approx(3 / 4)}
     (row,) = r["per_frame"]
     assert row["truth_sgs"] == TRUTH and row["truth_true"] < 1.0  # the kept truth lacks the small object
     assert len(row["candidates"]) == 9 and row["candidates"][-1]["sgs"] == IMPROVING
     assert row["candidates"][-1]["true"] > row["truth_true"]
     lines = "\n".join(J.markdown_prefers_truth(r))
-    assert "| merge | 1 | 0.0 % |" in lines and "| split | 1 | 100.0 % |" in lines and "add-deletenet 1" in lines
+    assert "| merge | 1 | 0.0 % | 0.0 % |" in lines and "| split | 1 | 100.0 % | 0.0 % |" in lines
+    assert "| splitnet | 1 | 100.0 % | 100.0 % |" in lines and "add-deletenet 1" in lines
 
 
 def test_prefers_truth_margins_come_from_the_checkpoint(refiner, staged, monkeypatch):

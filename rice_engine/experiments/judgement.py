@@ -11,7 +11,9 @@ them) is scored beside
   whose SO-Net score reaches the threshold.
 
 The truth *wins* a pair when the search would keep it: the candidate does not score more than
-``margin`` (``add_margin`` / ``merge_margin`` / ``delete_margin`` for those ops) above it (the tree's acceptance rule). SplitNet's
+``margin`` (``add_margin`` / ``merge_margin`` / ``delete_margin`` for those ops) above it (the tree's acceptance rule).
+It wins *strictly* when SGS-Net scores it above the candidate (no margin: the judge, not the rule);
+both are reported, overall, per kind and per group of frames (a video). SplitNet's
 proposals are those that pass the surface-step check (``min_cut_step``); the line splits are
 judged by SGS-Net alone. Proposals that truly improve on the kept
 truth (it can lack an object under ``min_size`` px, which Add may restore) are counted apart and
@@ -62,6 +64,8 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
     p = refiner.resolve_params(params, estimated_foreground=foreground == "estimate")
     rng = np.random.default_rng(seed)
     wins: dict[str, list[bool]] = {k: [] for k in KINDS + PROPOSAL_KINDS}
+    strict: dict[str, list[bool]] = {k: [] for k in KINDS + PROPOSAL_KINDS}
+    by_group: dict[str, dict[str, list[tuple[bool, bool]]]] = {}  # group → kind → (win, strict win)
     improving: dict[str, int] = dict.fromkeys(PROPOSAL_KINDS, 0)
     gaps: dict[str, list[float]] = {k: [] for k in KINDS + PROPOSAL_KINDS}  # candidate − truth, SGS-Net
     all_sgs: list[float] = []
@@ -97,22 +101,39 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
             if kind in improving and t > true[0]:
                 improving[kind] += 1
                 continue
-            wins[kind].append(bool(s <= sgs[0] + p.margin_for(_OP_OF.get(kind, kind))))
+            won, won_strictly = bool(s <= sgs[0] + p.margin_for(_OP_OF.get(kind, kind))), bool(s < sgs[0])
+            wins[kind].append(won)
+            strict[kind].append(won_strictly)
+            by_group.setdefault(name.split("/")[0], {}).setdefault(kind, []).append((won, won_strictly))
             gaps[kind].append(float(s - sgs[0]))
         per_frame.append(row)
     from scipy.stats import spearmanr
 
     rho = spearmanr(all_sgs, all_true).statistic if len(all_sgs) > 2 else float("nan")
     flat = [w for k in wins for w in wins[k]]
+    flat_strict = [w for k in strict for w in strict[k]]
     mistakes = [w for k in KINDS for w in wins[k]]
+
+    def share(xs: list) -> float:
+        return float(np.mean(xs)) if xs else float("nan")
+
+    groups = {g: {"kinds": {k: {"pairs": len(v), "truth_wins": share([a for a, _ in v]),
+                                "truth_wins_strict": share([b for _, b in v])} for k, v in kinds.items()},
+                  "overall": {"pairs": sum(len(v) for v in kinds.values()),
+                              "truth_wins": share([a for v in kinds.values() for a, _ in v]),
+                              "truth_wins_strict": share([b for v in kinds.values() for _, b in v])}}
+              for g, kinds in sorted(by_group.items())}
     return {"margin": p.margin_for("split"), "add_margin": p.margin_for("add"), "merge_margin": p.margin_for("merge"),
             "delete_margin": p.margin_for("delete"), "min_cut_step": p.min_cut_step, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
             "repeats": repeats,
             "kinds": {k: {"pairs": len(v), "truth_wins": float(np.mean(v)) if v else float("nan"),
+                          "truth_wins_strict": share(strict[k]),
                           "median_gap": float(np.median(gaps[k])) if gaps[k] else float("nan")}
                       for k, v in wins.items()},
             "improving_proposals": improving,
-            "overall": {"pairs": len(flat), "truth_wins": float(np.mean(flat)) if flat else float("nan")},
+            "overall": {"pairs": len(flat), "truth_wins": float(np.mean(flat)) if flat else float("nan"),
+                        "truth_wins_strict": share(flat_strict)},
+            "groups": groups,
             "mistakes_overall": {"pairs": len(mistakes),
                                  "truth_wins": float(np.mean(mistakes)) if mistakes else float("nan")},
             "spearman": float(rho), "per_frame": per_frame}
@@ -124,14 +145,31 @@ def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:
              f"merge margin {r.get('merge_margin', r['margin']):.3f}, delete margin "
              f"{r.get('delete_margin', r['margin']):.3f}, surface step "
              f"{1000 * (r.get('min_cut_step') or 0):.0f} mm, threshold {r['threshold']:.2f})", "",
-             "| candidate | pairs | truth wins | median SGS-Net gap (candidate − truth) |", "|---|---|---|---|"]
+             "| candidate | pairs | truth wins (the rule: within the margin) | strictly (SGS-Net scores the truth higher) "
+             "| median SGS-Net gap (candidate − truth) |", "|---|---|---|---|---|"]
+
+    def pct(v: dict, key: str) -> str:
+        x = v.get(key, float("nan"))
+        return "–" if v["pairs"] == 0 or x != x else f"{100 * x:.1f} %"
+
     for k, v in r["kinds"].items():
-        win = "–" if v["pairs"] == 0 else f"{100 * v['truth_wins']:.1f} %"
         gap = "–" if v["pairs"] == 0 else f"{v['median_gap']:+.3f}"
-        lines.append(f"| {k} | {v['pairs']} | {win} | {gap} |")
+        lines.append(f"| {k} | {v['pairs']} | {pct(v, 'truth_wins')} | {pct(v, 'truth_wins_strict')} | {gap} |")
     m, o = r["mistakes_overall"], r["overall"]
-    lines += [f"| single mistakes | {m['pairs']} | {100 * m['truth_wins']:.1f} % | |",
-              f"| **all** | {o['pairs']} | **{100 * o['truth_wins']:.1f} %** | |", "",
+    lines += [f"| single mistakes | {m['pairs']} | {100 * m['truth_wins']:.1f} % | | |",
+              f"| **all** | {o['pairs']} | **{pct(o, 'truth_wins')}** | **{pct(o, 'truth_wins_strict')}** | |", ""]
+    groups = r.get("groups") or {}
+    if len(groups) > 1:
+        kinds = [k for k in r["kinds"] if r["kinds"][k]["pairs"]]
+        lines += ["Per group (video): strictly / within the margin", "",
+                  "| group | " + " | ".join(kinds) + " | all |", "|---" * (len(kinds) + 2) + "|"]
+        for g, v in groups.items():
+            cells = [f"{pct(v['kinds'][k], 'truth_wins_strict')} / {pct(v['kinds'][k], 'truth_wins')}"
+                     if k in v["kinds"] else "–" for k in kinds]
+            lines.append(f"| {g} | " + " | ".join(cells) + f" | {pct(v['overall'], 'truth_wins_strict')} / "
+                                                             f"{pct(v['overall'], 'truth_wins')} |")
+        lines.append("")
+    lines += ["",
               f"Spearman (SGS-Net score vs true 0.8·F + 0.2·F@.75, all candidates and truths): {r['spearman']:.3f}. "
               f"Proposals that truly improve on the kept truth (left out): "
               + ", ".join(f"{k} {n}" for k, n in r["improving_proposals"].items()) + "", ""]
