@@ -59,3 +59,16 @@ def random_nets():
 
     torch.manual_seed(0)
     return RiceNets(NetConfig())
+
+
+@pytest.fixture(scope="module")
+def stub_server():
+    """A real server on loopback (REST + gRPC, ephemeral ports) with one stub-engine worker, for one module."""
+    from service.config import Settings
+    from service.server import ThreadedServer
+
+    s = Settings(host="127.0.0.1", http_port=0, grpc_port=0, devices="cpu", workers_per_device=1,
+                 engine="service.testing:StubRefiner", heartbeat_interval_s=0.2, log_level="warning")
+    srv = ThreadedServer(s).start(wait_ready_s=60)
+    yield srv
+    srv.stop()

@@ -58,15 +58,6 @@ def test_reply_budget_window_forgets_old_replies():
         ReplyBudget(max_share=1.5)
 
 
-@pytest.fixture(scope="module")
-def stub_server():
-    s = Settings(host="127.0.0.1", http_port=0, grpc_port=0, devices="cpu", workers_per_device=1,
-                 engine="service.testing:StubRefiner", heartbeat_interval_s=0.2, log_level="warning")
-    srv = ThreadedServer(s).start(wait_ready_s=60)
-    yield srv
-    srv.stop()
-
-
 def test_reply_budget_shrinks_the_search(stub_server):
     """The stub engine works until its deadline: the time it ran is the search's share."""
     rgb, depth, initial, intr = synthetic_frame(120, 160, 4)

@@ -16,15 +16,8 @@ APIS = ["rest-multipart", "rest-protobuf", "grpc"]
 
 
 @pytest.fixture(scope="module")
-def server():
-    from service.config import Settings
-    from service.server import ThreadedServer
-
-    s = Settings(host="127.0.0.1", http_port=0, grpc_port=0, devices="cpu", workers_per_device=1,
-                 engine="service.testing:StubRefiner", heartbeat_interval_s=0.2, log_level="warning")
-    srv = ThreadedServer(s).start(wait_ready_s=60)
-    yield srv
-    srv.stop()
+def server(stub_server):
+    return stub_server
 
 
 @pytest.fixture(scope="module")

@@ -290,17 +290,24 @@ def _fill_images(req: Any, images: dict[str, Union[bytes, np.ndarray]]) -> None:
             img.CopyFrom(pb.Image(encoding=enc, data=v))
 
 
-def build_request(images: dict[str, Union[bytes, np.ndarray]], options: dict[str, Any]):
-    """A ``rice.v1.RefineRequest`` from prepared images and an options dict (:func:`build_options`)."""
-    pb = _pb()
-    req = pb.RefineRequest()
+def _message(cls: Any, images: dict[str, Union[bytes, np.ndarray]], options: dict[str, Any]) -> Any:
+    """A request message of ``cls`` with what refine and score requests share: images, request id,
+    intrinsics, depth scale."""
+    req = cls()
     _fill_images(req, images)
     if options.get("request_id"):
         req.request_id = options["request_id"]
     if "intrinsics" in options:
-        req.intrinsics.CopyFrom(pb.Intrinsics(**options["intrinsics"]))
+        req.intrinsics.CopyFrom(_pb().Intrinsics(**options["intrinsics"]))
     if "depth_scale" in options:
         req.depth_scale = options["depth_scale"]
+    return req
+
+
+def build_request(images: dict[str, Union[bytes, np.ndarray]], options: dict[str, Any]):
+    """A ``rice.v1.RefineRequest`` from prepared images and an options dict (:func:`build_options`)."""
+    pb = _pb()
+    req = _message(pb.RefineRequest, images, options)
     for k, v in options.get("tree", {}).items():
         if k == "ops":
             req.tree.ops.extend(v)
@@ -319,14 +326,8 @@ def build_request(images: dict[str, Union[bytes, np.ndarray]], options: dict[str
 
 def build_score_request(images: dict[str, Union[bytes, np.ndarray]], options: dict[str, Any]):
     """A ``rice.v1.ScoreRequest`` from prepared images and a score options dict."""
-    pb = _pb()
-    req = pb.ScoreRequest()
-    _fill_images(req, images)
-    if options.get("request_id"):
-        req.request_id = options["request_id"]
-    if "intrinsics" in options:
-        req.intrinsics.CopyFrom(pb.Intrinsics(**options["intrinsics"]))
-    for k in ("depth_scale", "min_size", "deadline_ms"):
+    req = _message(_pb().ScoreRequest, images, options)
+    for k in ("min_size", "deadline_ms"):
         if k in options:
             setattr(req, k, options[k])
     return req
