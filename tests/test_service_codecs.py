@@ -109,7 +109,7 @@ def test_header_limits_refuse_before_decoding(monkeypatch) -> None:
     ("xyz", {"depth": None, "xyz": Blob(npy(np.full((48, 64, 3), np.inf, np.float32)))}, None),
     ("initial", {"initial": Blob(npy(INITIAL.astype(np.float32)))}, None),
     ("initial", {"initial": Blob(rio.encode_rgb(RGB))}, None),
-    ("initial", {"initial": None}, None),
+    ("initial", {"initial": Blob(b"")}, None),  # a part without bytes (no part at all: the server segments)
     ("intrinsics", None, {"intrinsics": None}),
     ("intrinsics", None, {"intrinsics": {"fx": 0, "fy": 1, "cx": 0, "cy": 0}}),
     ("params.intrinsics.fx", None, {"intrinsics": {"fx": "big", "fy": 1, "cx": 0, "cy": 0}}),
@@ -126,6 +126,12 @@ def test_header_limits_refuse_before_decoding(monkeypatch) -> None:
 ])
 def test_bad_input_names_the_field(field, b, opts) -> None:
     refused(field, blobs(**(b or {})), opts)
+
+
+def test_a_refine_without_initial_decodes_to_a_job_the_worker_segments() -> None:
+    req = decode(blobs(initial=None))
+    assert req.initial is None and req.job().initial is None
+    assert req.frame.rgb.shape == RGB.shape
 
 
 def test_acceptance_rules_reach_refine_params_from_json_and_protobuf() -> None:
