@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rice_engine.experiments.paper import initial_segmentation, load_frames
+from rice_engine.experiments.frames import initial_segmentation, load_frames
 from rice_engine.refiner import Refiner
 
 PROFILES = ("uoisnet3d", "ucn", "maskrcnn", "pointgroup")

@@ -21,7 +21,7 @@ from dataclasses import replace
 import numpy as np
 from tqdm import tqdm
 
-from rice_engine.experiments.paper import engine_view, frame_foreground, initial_segmentation, load_frames
+from rice_engine.experiments.frames import engine_view, frame_foreground, initial_segmentation, load_frames
 from rice_engine.metrics import graph_score_target
 from rice_engine.refiner import Refiner
 from rice_engine.types import RefineParams

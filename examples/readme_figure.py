@@ -15,7 +15,7 @@ import argparse
 
 import numpy as np
 
-from rice_engine.experiments.paper import initial_segmentation, labelled_foreground, load_frames
+from rice_engine.experiments.frames import initial_segmentation, labelled_foreground, load_frames
 from rice_engine.metrics import frame_metrics
 from rice_engine.refiner import Refiner
 from rice_engine.types import RefineParams

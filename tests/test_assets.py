@@ -356,7 +356,8 @@ REAL_SMALL = dict(width=160, height=120, views=2, min_objects=4, max_objects=6, 
 @pytest.fixture(scope="module")
 def realistic_run(tiny_cache, tmp_path_factory):
     pytest.importorskip("pybullet")
-    from rice_engine.data.synth import SynthConfig, run_synth
+    from rice_engine.data.scenes import run_synth
+    from rice_engine.data.synth import SynthConfig
 
     out = tmp_path_factory.mktemp("real")
     cfg = SynthConfig(style="realistic", assets=str(tiny_cache), seed=2, **REAL_SMALL)
@@ -398,7 +399,8 @@ def test_realistic_frames_are_labelled_with_sensor_depth(realistic_run):
 
 
 def test_realistic_is_deterministic_and_held_out(realistic_run, tiny_cache, tmp_path):
-    from rice_engine.data.synth import SynthConfig, run_synth
+    from rice_engine.data.scenes import run_synth
+    from rice_engine.data.synth import SynthConfig
 
     out, cfg, _ = realistic_run
     run_synth(cfg, tmp_path / "again", scenes=1, start=1, progress=False)
@@ -419,7 +421,8 @@ def test_realistic_is_deterministic_and_held_out(realistic_run, tiny_cache, tmp_
 
 
 def test_camouflaged_objects_wear_the_table_texture(realistic_run, tiny_cache, tmp_path):
-    from rice_engine.data.synth import SynthConfig, run_synth
+    from rice_engine.data.scenes import run_synth
+    from rice_engine.data.synth import SynthConfig
 
     _, plain_cfg, _ = realistic_run
     assert "camouflage" not in plain_cfg.to_dict()  # splits made before the option keep their config
@@ -526,7 +529,8 @@ def _default_scene_fingerprint(view_dir: Path) -> dict:
 
 def test_default_style_output_is_unchanged(tmp_path):
     pytest.importorskip("pybullet")
-    from rice_engine.data.synth import SynthConfig, run_synth
+    from rice_engine.data.scenes import run_synth
+    from rice_engine.data.synth import SynthConfig
 
     cfg = SynthConfig(seed=5, width=96, height=72, views=2, min_objects=4, max_objects=5, min_area=10, settle_steps=80)
     assert "style" not in cfg.to_dict()

@@ -59,7 +59,8 @@ def test_scene_builds_and_renders(scene):
 def test_first_render_is_the_datasets_view_0(scene, tmp_path):
     """The scene and camera are those of ``rice data synth`` (same seed, split, index)."""
     from rice_engine.data import read_frame
-    from rice_engine.data.synth import SynthConfig, generate_scene
+    from rice_engine.data.scenes import generate_scene
+    from rice_engine.data.synth import SynthConfig
 
     generate_scene(SynthConfig(seed=SEED, split="test", views=1, **SMALL), 0, tmp_path)
     frame, labels, _ = read_frame(tmp_path / "scene_000000" / "view_0")

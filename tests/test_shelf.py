@@ -151,7 +151,8 @@ def test_segmenter_without_any_plane_or_depth_returns_nothing():
 pytest.importorskip("pybullet")
 
 from rice_engine.data import list_frames, read_frame  # noqa: E402
-from rice_engine.data.synth import STYLES, SynthConfig, run_synth  # noqa: E402
+from rice_engine.data.scenes import run_synth  # noqa: E402
+from rice_engine.data.synth import STYLES, SynthConfig  # noqa: E402
 
 SMALL = dict(style="shelf", assets="none", width=192, height=144, views=2, min_objects=4, max_objects=6, min_area=30,
              settle_steps=120)

@@ -88,7 +88,7 @@ def test_refining_the_ground_truth_of_a_real_frame_leaves_it(shipped, ycbv_frame
     objects carry printed labels that the synthetic training objects lack."""
     from rice_engine.experiments import labelled_foreground
 
-    from rice_engine.experiments.paper import engine_view
+    from rice_engine.experiments.frames import engine_view
 
     frame, gt = ycbv_frame
     fg = labelled_foreground(gt) if foreground else None

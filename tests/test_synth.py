@@ -15,12 +15,12 @@ from rice_engine import io  # noqa: E402
 from rice_engine.cli import build_parser  # noqa: E402
 from rice_engine.data import list_frames, read_frame  # noqa: E402
 from rice_engine.data import noise  # noqa: E402
+from rice_engine.data.scenes import run_synth  # noqa: E402
 from rice_engine.data.synth import (  # noqa: E402
     RANDOM_URDF_SPLIT,
     SHIPPED_MESHES,
     SynthConfig,
     depth_buffer_to_z,
-    run_synth,
     sample_object,
     scene_done,
     tiny_intrinsics,

@@ -13,7 +13,8 @@ OBJECT_COUNTS = {"default": (20, 30), "realistic": (5, 15), "shelf": (4, 12)}
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from .synth import SynthConfig, run_synth
+    from .scenes import run_synth
+    from .synth import SynthConfig
 
     lo, hi = OBJECT_COUNTS[args.style]
     extra = {}

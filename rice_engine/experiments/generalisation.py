@@ -28,7 +28,7 @@ from tqdm import tqdm
 from ..data.perturb import OVER_SEGMENTING, UNDER_SEGMENTING
 from ..metrics import frame_metrics
 from ..types import THRESHOLD_FALLBACK, RefineParams
-from .paper import engine_view, frame_foreground, initial_segmentation
+from .frames import engine_view, frame_foreground, initial_segmentation
 
 # The paper's acceptance rule: SO-Net threshold 0.7, a child kept when SGS-Net scores it above its
 # parent (no margins). The Add op keeps the checkpoint's margins (0.1 with a caller's foreground; 1.0,

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from ..data.mistakes import KINDS, one_mistake
 from ..metrics import graph_score_target
 from ..types import RefineParams
-from .paper import frame_foreground
+from .frames import frame_foreground
 
 PROPOSAL_KINDS = ("splitnet", "merge-splitnet", "deletenet", "add-deletenet")
 _OP_OF = dict(zip(PROPOSAL_KINDS, ("split", "merge", "delete", "add")))
@@ -197,7 +197,7 @@ def run_cut_depth(refiner, frames, params: Optional[RefineParams] = None,
     from ..graph import SegGraph
     from ..ops.graph_ops import OpContext
     from ..tree import score_graphs
-    from .paper import engine_view, initial_segmentation
+    from .frames import engine_view, initial_segmentation
 
     p = refiner.resolve_params(params)
     right: list[float] = []

@@ -129,7 +129,7 @@ def best_threshold(conf: Sequence[float], right: Sequence[bool]) -> dict[str, fl
 def run_uncertainty(refiner, frames, methods: Sequence[str], params: RefineParams, foreground: str = "estimate",
                     seed: int = 0) -> dict[str, Any]:
     from ..experiments.judgement import auroc
-    from .paper import engine_view, frame_foreground, initial_segmentation
+    from .frames import engine_view, frame_foreground, initial_segmentation
 
     acc = {v: {"pix_pos": [], "pix_neg": [], "obj_conf": [], "obj_right": []} for v in VARIANTS}
     calibration = getattr(refiner, "uncertainty_calibration", None)  # the checkpoint's, for "evidence"
