@@ -116,3 +116,31 @@ def test_pool_gauges_come_from_a_registered_collector():
     assert m.registry.get_sample_value("rice_queue_depth") == 2
     assert m.registry.get_sample_value("rice_workers", {"state": "busy"}) == 1
     assert m.registry.get_sample_value("rice_worker_rss_bytes", {"slot": "0"}) == 123
+
+
+def _import_graph() -> dict[str, set[str]]:
+    mods = {_module(p): p for pkg in PACKAGES for p in _sources(pkg)}
+    # an import of one's own package (``from . import errors`` names it) is not an edge: the package's
+    # __init__ runs before any of its modules anyway
+    return {m: {t for t in imports(p) if t in mods and t != m and not m.startswith(t + ".")} for m, p in mods.items()}
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected groups of more than one module (each an import circle)."""
+    import networkx as nx
+
+    g = nx.DiGraph([(a, b) for a, targets in graph.items() for b in targets])
+    return sorted(sorted(c) for c in nx.strongly_connected_components(g) if len(c) > 1)
+
+
+def test_no_import_circle_remains():
+    """Module-level and in-function imports alike: a lazy import back is still a circle of responsibilities
+    (``data/scenes.py`` dispatches the styles, ``experiments/frames.py`` holds what the experiments share)."""
+    assert cycles(_import_graph()) == []
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]  # the check can fail
+
+
+def test_the_engine_imports_no_service_module():
+    graph = _import_graph()
+    assert {m: sorted(t for t in ts if t.startswith("service")) for m, ts in graph.items()
+            if m.startswith("rice_engine") and any(t.startswith("service") for t in ts)} == {}
