@@ -71,6 +71,18 @@ def test_a_preset_that_harms_the_truth_on_a_holdout_split_is_not_chosen():
     assert G.choose(rs, ["A", "B"], hold) == "A"
 
 
+def test_when_every_preset_harms_the_truth_somewhere_the_fewest_failed_splits_win():
+    """B gains most but fails on two splits, A and C on one each: the better of A and C (C) is taken,
+    not B (the old fallback allowed every preset then)."""
+    gains = {(p, v): g for p, g in (("A", 0.1), ("B", 0.5), ("C", 0.2)) for v in ("0000", "0001", "0002")}
+    rs = records(gains, {})
+    loss = {("A", "s0"): 0.05, ("B", "s0"): 0.05, ("B", "s1"): 0.05, ("C", "s1"): 0.02}
+    hold = [G.Record(ds, ds, f"{ds}/v0", p, "truth", fg, 1.0, 1.0 - loss.get((p, ds), 0.0))
+            for ds in ("s0", "s1") for p in ("A", "B", "C") for fg in G.FOREGROUNDS]
+    assert [G.truth_violations(p, hold) for p in "ABC"] == [1, 2, 1]
+    assert G.choose(rs, ["A", "B", "C"], hold) == "C"
+
+
 def test_complete_keeps_only_runs_every_preset_has():
     rs = [rec("a", "a/1", "A", "truth", "labels", 1, 1), rec("a", "a/1", "B", "truth", "labels", 1, 1),
           rec("a", "a/2", "A", "truth", "labels", 1, 1)]

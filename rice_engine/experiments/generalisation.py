@@ -197,18 +197,25 @@ def objective(records: Sequence[Record]) -> tuple[bool, float, float]:
     return (min(truth) >= -TRUTH_LOSS_LIMIT, float(np.mean(gains)) if gains else 0.0, min(truth))
 
 
-def choose(records: Sequence[Record], presets: Sequence[str], holdout: Sequence[Record] = ()) -> str:
-    """The preset with the best :func:`objective` on ``records``; a preset whose truth loses more
-    than TRUTH_LOSS_LIMIT points on a held-out synthetic split (``holdout``) is taken only if all do."""
-    def ok_holdout(p: str) -> bool:
-        for ds in {r.dataset for r in holdout}:
-            for f in FOREGROUNDS:
-                t = gain(_select(holdout, dataset=ds, preset=p, method="truth", foreground=f), "truth")
-                if np.isfinite(t) and t < -TRUTH_LOSS_LIMIT:
-                    return False
-        return True
+def truth_violations(p: str, holdout: Sequence[Record]) -> int:
+    """On how many held-out synthetic splits the truth loses more than TRUTH_LOSS_LIMIT points under
+    preset ``p`` (with either foreground)."""
+    bad = 0
+    for ds in sorted({r.dataset for r in holdout}):
+        losses = [gain(_select(holdout, dataset=ds, preset=p, method="truth", foreground=f), "truth")
+                  for f in FOREGROUNDS]
+        bad += any(np.isfinite(t) and t < -TRUTH_LOSS_LIMIT for t in losses)
+    return bad
 
-    allowed = [p for p in presets if ok_holdout(p)] or list(presets)
+
+def choose(records: Sequence[Record], presets: Sequence[str], holdout: Sequence[Record] = ()) -> str:
+    """The preset with the best :func:`objective` on ``records`` among those that cost the truth more than
+    TRUTH_LOSS_LIMIT points on the fewest held-out synthetic splits (``holdout``): none when some preset
+    manages that. (Until 2026-12-24, when every preset failed somewhere, all of them were allowed, so the
+    fold could take the one that failed on most splits.)"""
+    fails = {p: truth_violations(p, holdout) for p in presets}
+    fewest = min(fails.values())
+    allowed = [p for p in presets if fails[p] == fewest]
     return max(allowed, key=lambda p: objective(_select(records, preset=p)))
 
 
