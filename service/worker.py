@@ -290,11 +290,11 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
             cancelled.discard(job_id)
         if reply[0] == "result":
             reply[2]["sent_at"] = time.monotonic()  # the pool measures the way back from here
-        run_s = time.perf_counter() - t
+        run_s, cpu_s = time.perf_counter() - t, _cpu_s() - cpu0
         chan.send(reply)
         reply = None
         if governor is not None and kind is None:
-            changed = governor.observe(run_s, _cpu_s() - cpu0)
+            changed = governor.observe(run_s, cpu_s)
             if changed is not None:
                 log.info("torch threads changed: the cores are shared" if changed == 1 else
                          "torch threads restored: trying the full team again", extra={"threads": changed})
