@@ -8,10 +8,10 @@ from rice_engine.cli import main as engine_main
 
 SERVICE_COMMANDS = [
     "service.serve_cli",   # rice serve
-    "service.client_cli",  # rice client | demo
-    "service.loadtest",    # rice loadtest
-    "service.bench",       # rice bench-service
-    "service.bag_cli",     # rice bag
+    "service.tools.client_cli",  # rice client | demo
+    "service.tools.loadtest",    # rice loadtest
+    "service.tools.bench",       # rice bench-service
+    "service.tools.bag_cli",     # rice bag
 ]
 
 

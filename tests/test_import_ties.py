@@ -144,3 +144,11 @@ def test_the_engine_imports_no_service_module():
     graph = _import_graph()
     assert {m: sorted(t for t in ts if t.startswith("service")) for m, ts in graph.items()
             if m.startswith("rice_engine") and any(t.startswith("service") for t in ts)} == {}
+
+
+def test_the_server_imports_no_tool():
+    """``service/tools/`` (client CLI, load tester, bench, bag) sits apart: only the ``rice`` entry point names it."""
+    graph = _import_graph()
+    users = {m for m, ts in graph.items() if any(t.startswith("service.tools") for t in ts)
+             and not m.startswith("service.tools")}
+    assert users == set(), users

@@ -25,7 +25,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from service.client import GrpcClient, RestClient, RiceError
 from service.config import Settings
-from service.loadtest import LoadSpec, Outcome, Target, memory_trend, run_load
+from service.tools.loadtest import LoadSpec, Outcome, Target, memory_trend, run_load
 from service.server import ThreadedServer
 from service.testing import fault_seed, synthetic_frame
 from helpers import ServeProcess, metric, wait_for

@@ -31,7 +31,7 @@ import numpy as np
 from rice_engine.bench import bench_scene
 from rice_engine.data.perturb import simulate_initial
 
-from .codecs import SERVER_STAGES
+from ..codecs import SERVER_STAGES
 
 # a request's stages in the order it passes them: the client's, the server's (codecs.SERVER_STAGES,
 # which add up to the server's ``total``), the client's again; together they make the round trip
@@ -61,9 +61,9 @@ def run(weights: Optional[str] = None, requests: int = 8, concurrency: tuple[int
         size: tuple[int, int] = (640, 480), image_encoding: str = "auto") -> dict[str, Any]:
     """``devices``: the server's ``devices`` setting (cpu, cuda:0, auto, …); ``workers`` per device;
     ``size``: (width, height) of the frame; ``image_encoding``: the clients' (auto: raw on loopback)."""
-    from .client import GrpcClient, RestClient
-    from .config import Settings
-    from .server import ThreadedServer
+    from ..client import GrpcClient, RestClient
+    from ..config import Settings
+    from ..server import ThreadedServer
 
     settings = Settings(host="127.0.0.1", http_port=0, grpc_port=0, devices=devices, workers_per_device=workers,
                         torch_threads=threads, weights=weights, log_level="warning", queue_size=64)

@@ -93,7 +93,7 @@ def _intrinsics(text: Optional[str]):
 
 
 def _client(a: argparse.Namespace):
-    from .client import GrpcClient, RestClient
+    from ..client import GrpcClient, RestClient
 
     if a.grpc:
         return GrpcClient(a.grpc, api_key=a.api_key)
@@ -103,7 +103,7 @@ def _client(a: argparse.Namespace):
 def run_client(a: argparse.Namespace) -> int:
     from rice_engine.data.frame_format import read_frame
 
-    from .client import GrpcClient, RiceError
+    from ..client import GrpcClient, RiceError
 
     kw: dict[str, Any] = {"seed": a.seed, "deadline_ms": a.deadline_ms, "params": _params_from_args(a)}
     rgb_arr = initial_arr = None
@@ -148,7 +148,7 @@ def run_client(a: argparse.Namespace) -> int:
 
 def _run_score(a: argparse.Namespace, images: dict[str, Any], kw: dict[str, Any]) -> int:
     """``rice client --score``: the labels' quality estimate; writes score.json and missed_labels.png."""
-    from .client import GrpcClient, RiceError
+    from ..client import GrpcClient, RiceError
 
     images = dict(images)
     images["labels"] = images.pop("initial")
@@ -183,7 +183,7 @@ def _run_score(a: argparse.Namespace, images: dict[str, Any], kw: dict[str, Any]
 def run_demo(a: argparse.Namespace) -> int:
     from rice_engine.data.frame_format import is_frame_dir, read_frame
 
-    from .client import GrpcClient, RestClient, RiceError
+    from ..client import GrpcClient, RestClient, RiceError
 
     frame_dir = Path(a.frame)
     if not is_frame_dir(frame_dir) or not (frame_dir / "initial.png").is_file():
@@ -194,9 +194,9 @@ def run_demo(a: argparse.Namespace) -> int:
     server = None
     url, target = a.url, a.grpc
     if a.start:
-        from .config import Settings
-        from .logs import setup_logging
-        from .server import ThreadedServer
+        from ..config import Settings
+        from ..logs import setup_logging
+        from ..server import ThreadedServer
 
         setup_logging("warning", "text")
         print("rice demo: starting a service in this process (loading the engine) …")

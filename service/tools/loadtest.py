@@ -237,8 +237,8 @@ def make_frames(spec: LoadSpec) -> list[_Frame]:
     """``spec.frames`` synthetic frames with object counts spread over ``spec.objects``, encoded once."""
     from rice_engine import image_io as rio
 
-    from .client import build_options, build_request, prepare_images
-    from .testing import synthetic_frame
+    from ..client import build_options, build_request, prepare_images
+    from ..testing import synthetic_frame
 
     lo, hi = spec.objects
     counts = np.linspace(lo, hi, num=max(1, spec.frames)).round().astype(int)
@@ -268,7 +268,7 @@ def fault_plan(spec: LoadSpec) -> list[Optional[str]]:
 
 
 def _seed_and_deadline(spec: LoadSpec, i: int, fault: Optional[str]) -> tuple[int, Optional[float]]:
-    from .testing import fault_seed
+    from ..testing import fault_seed
 
     if fault is None:
         return (fault_seed("sleep", spec.sleep_ms) if spec.sleep_ms else i), spec.deadline_ms
@@ -693,9 +693,9 @@ def register(subparsers) -> None:
 def start_server(engine: str, workers: int, queue_size: int, stub_work_ms: float, faults: bool,
                  devices: str = "cpu"):
     """An in-process ThreadedServer on loopback (ephemeral ports), ready."""
-    from .config import Settings
-    from .logs import setup_logging
-    from .server import ThreadedServer
+    from ..config import Settings
+    from ..logs import setup_logging
+    from ..server import ThreadedServer
 
     spec = {"stub": STUB_ENGINE, "real": REAL_ENGINE}.get(engine, engine)
     kw: dict[str, Any] = dict(host="127.0.0.1", http_port=0, grpc_port=0, devices=devices, workers_per_device=workers,
