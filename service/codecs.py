@@ -30,7 +30,7 @@ from rice_engine.types import (ALL_OPS, Frame, InputError, Intrinsics, ParamSpec
 
 from .config import Settings
 from .errors import InvalidRequest
-from .jobs import RefineJob, ScoreJob
+from .runtime.jobs import RefineJob, ScoreJob
 
 OUTPUT_NAMES = ("labels", "uncertainty", "contour_mean")
 DEFAULT_OUTPUTS = ("labels", "uncertainty")

@@ -16,7 +16,7 @@ from rice_engine.types import RefineResult, ScoreResult
 from .codecs import Blob, Decoded, DecodedRequest, decode_request, operation_of
 from .config import Settings
 from .metrics import ServiceMetrics
-from .pool import PoolResult, WorkerPool, deadline_from
+from .runtime.pool import PoolResult, WorkerPool, deadline_from
 
 
 class ApiKeyCheck:

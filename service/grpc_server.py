@@ -28,7 +28,7 @@ from .core import ApiKeyCheck, RefineCore
 from .errors import InvalidRequest, ServiceError
 from .logs import request_id_var
 from .metrics import ServiceMetrics
-from .pool import WorkerPool
+from .runtime.pool import WorkerPool
 from .proto_codec import RESPONSE, error_message, parse_request_bytes, request_parts, response_message
 
 log = logging.getLogger("rice.grpc")

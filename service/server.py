@@ -28,7 +28,7 @@ from .config import Settings
 from .core import RefineCore
 from .grpc_server import GrpcServer
 from .metrics import ServiceMetrics
-from .pool import WorkerPool
+from .runtime.pool import WorkerPool
 
 log = logging.getLogger("rice.server")
 

@@ -18,10 +18,10 @@ import pytest
 from rice_engine.types import Frame, Intrinsics, RefineParams
 from service.config import Settings
 from service.errors import EngineFailed, EngineOutOfMemory, NoHealthyWorker
-from service.pool import WorkerPool
+from service.runtime.pool import WorkerPool
 from service.testing import (DEVICE_ASSERT, ILLEGAL_ADDRESS, AcceleratorError, OutOfMemoryError, fault_seed,
                              stub_report, synthetic_frame)
-from service.worker import is_sticky_cuda_error
+from service.runtime.worker import is_sticky_cuda_error
 from helpers import wait_for
 
 STUB = "service.testing:StubRefiner"

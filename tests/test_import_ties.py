@@ -75,7 +75,7 @@ def test_the_public_proto_module_is_the_generated_code():
 @pytest.mark.parametrize("module, forbidden", [
     ("rice_engine/graph.py", "rice_engine.ops"),
     ("rice_engine/types.py", "rice_engine."),
-    ("service/metrics.py", "service.pool"),
+    ("service/metrics.py", "service.runtime.pool"),
 ])
 def test_base_modules_import_nothing_above_them(module, forbidden):
     found = sorted(n for n in imports(REPO / module) if n.startswith(forbidden))

@@ -17,7 +17,7 @@ from service import codecs
 from service.codecs import REFINE, SCORE, Blob, DecodedRequest, DecodedScoreRequest, decode_request, parse_options
 from service.config import Settings
 from service.core import ApiKeyCheck
-from service.jobs import RefineJob, ScoreJob, as_job
+from service.runtime.jobs import RefineJob, ScoreJob, as_job
 from service.testing import StubRefiner, synthetic_frame
 
 S = Settings()

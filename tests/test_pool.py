@@ -16,9 +16,9 @@ from rice_engine.types import Frame, Intrinsics, RefineParams
 from service.config import Settings
 from service.errors import (DeadlineExceeded, Draining, EngineFailed, EngineOutOfMemory, InvalidRequest,
                             NoHealthyWorker, Overloaded, WorkerFailed)
-from service.pool import WorkerPool
+from service.runtime.pool import WorkerPool
 from service.testing import fault_seed, synthetic_frame
-from service.transport import recv_msg, send_msg
+from service.runtime.transport import recv_msg, send_msg
 from helpers import wait_for
 
 STUB = "service.testing:StubRefiner"

@@ -106,7 +106,7 @@ def test_worker_death_after_the_deadline_is_a_deadline_error(pool_server) -> Non
     assert wait_for(lambda: pool.ready_count == pool.size and pool.busy_count == 0, 15)
     rgb, depth, initial, intr = synthetic_frame(48, 64, 3)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("service.pool.DEADLINE_GRACE_S", 5.0)  # hold the answer open past the deadline
+        mp.setattr("service.runtime.pool.DEADLINE_GRACE_S", 5.0)  # hold the answer open past the deadline
         result = {}
 
         def call():

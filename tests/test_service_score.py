@@ -23,7 +23,7 @@ from rice_engine.data import read_frame
 from rice_engine.refiner import Refiner
 from service.client import GrpcClient, RestClient, RiceError
 from service.config import Settings
-from service.pool import DEADLINE_GRACE_S
+from service.runtime.pool import DEADLINE_GRACE_S
 from service.server import ThreadedServer
 
 from scenes import box_scene

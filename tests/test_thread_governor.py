@@ -1,4 +1,4 @@
-"""The CPU worker's thread governor (service/thread_governor.py): one torch thread while another
+"""The CPU worker's thread governor (service/runtime/thread_governor.py): one torch thread while another
 process keeps the cores busy, the full team again after a probe finds them free; and in a real
 server, a worker beside a CPU hog goes down to one thread."""
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.thread_governor import ThreadGovernor
+from service.runtime.thread_governor import ThreadGovernor
 
 
 class Clock:
@@ -50,7 +50,7 @@ def test_the_worker_config_turns_it_on_for_cpu_slots_only():
     from types import SimpleNamespace
 
     from service.config import Settings
-    from service.pool import WorkerPool
+    from service.runtime.pool import WorkerPool
 
     def cfg(settings, device):
         return WorkerPool._worker_cfg(SimpleNamespace(settings=settings, _slots=[device]), device)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import gc
 import weakref
 
-from service import worker
+from service.runtime import worker
 
 
 class _Node:

@@ -11,7 +11,7 @@ from typing import Optional
 from ..config import Settings
 from ..core import RefineCore
 from ..metrics import ServiceMetrics
-from ..pool import WorkerPool
+from ..runtime.pool import WorkerPool
 from .middleware import ObserveMiddleware
 from .problems import install_handlers
 from .routes import MOUNTS, ROUTERS

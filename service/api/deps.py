@@ -23,7 +23,7 @@ from ..core import RefineCore
 from ..errors import InvalidRequest
 from ..logs import request_id_var
 from ..metrics import ServiceMetrics
-from ..pool import WorkerPool
+from ..runtime.pool import WorkerPool
 from ..proto_codec import parse_request_bytes, request_parts, response_message
 
 log = logging.getLogger("rice.api")

@@ -49,11 +49,11 @@ from typing import Any, Callable, Optional, Union
 
 from rice_engine.types import RefineResult, ScoreResult
 
-from .config import Settings
-from .errors import (DeadlineExceeded, Draining, EngineFailed, EngineOutOfMemory, InvalidRequest, NoHealthyWorker,
+from ..config import Settings
+from ..errors import (DeadlineExceeded, Draining, EngineFailed, EngineOutOfMemory, InvalidRequest, NoHealthyWorker,
                      Overloaded, ServiceError, WorkerFailed)
 from .jobs import Job, RefineJob, as_job
-from .metrics import PoolCollector, ServiceMetrics
+from ..metrics import PoolCollector, ServiceMetrics
 from .reply_budget import ReplyBudget
 from .transport import recv_msg, send_msg
 from .worker import worker_main
@@ -295,7 +295,7 @@ class WorkerPool:
     # ------------------------------------------------------------------ requests
     async def run(self, job: Job, *, timeout_s: float, request_id: str = "",
                   left_s: Optional[float] = None) -> PoolResult:
-        """Run one typed job (:class:`~service.jobs.RefineJob` or :class:`~service.jobs.ScoreJob`) within
+        """Run one typed job (:class:`~service.runtime.jobs.RefineJob` or :class:`~service.runtime.jobs.ScoreJob`) within
         ``timeout_s`` (``left_s``: what is left of it now, when the front end already spent some; default
         all). Every kind shares the queue, admission control, deadline and retries; a refine job's engine
         is told the time left.

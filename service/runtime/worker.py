@@ -1,7 +1,7 @@
 """The worker process: loads the engine once, then refines one job at a time.
 
 Threads inside a worker:
-- main: load the engine, then take typed jobs (``service.jobs``) and run each: ``job.run(engine)``
+- main: load the engine, then take typed jobs (``service.runtime.jobs``) and run each: ``job.run(engine)``
   is ``engine.refine`` for a :class:`RefineJob`, ``engine.assess`` for a :class:`ScoreJob`;
 - reader: receive messages from the API process (jobs, cancels, stop); an
   end-of-file (the API process is gone) ends the worker;
@@ -193,7 +193,7 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _set_threads(int(cfg.get("threads", 1)))
-    from .logs import setup_logging
+    from ..logs import setup_logging
 
     setup_logging(cfg.get("log_level", "info"), cfg.get("log_format", "json"), extra={"slot": slot, "device": device})
     chan = _Channel(conn)
