@@ -40,7 +40,7 @@ def _convert():
     try:
         from rice_ros import convert
     except ImportError:
-        here = Path(__file__).resolve().parents[1] / "clients" / "ros"
+        here = Path(__file__).resolve().parents[2] / "clients" / "ros"
         if not (here / "rice_ros" / "convert.py").is_file():
             raise SystemExit("rice bag needs rice-ros: pip install ./clients/ros") from None
         sys.path.append(str(here))

@@ -128,7 +128,7 @@ def ref_python(ref: str, log=print) -> tuple[Path, str]:
         if not py.exists():
             raise SystemExit(f"--compare {ref}: no {py}; run `make install` there first")
         return py, str(p)
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # the checkout (service/tools/bench.py)
     try:
         sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--verify", f"{ref}^{{commit}}"], check=True,
                              capture_output=True, text=True).stdout.strip()
