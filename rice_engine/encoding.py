@@ -200,7 +200,8 @@ class FrameEncoder:
                 part = list(items[start:start + self.chunk])
                 need_split = any(it.need_split for it in part)
                 t_chunk = time.perf_counter()
-                if self.stop_at is not None and t_chunk + CHUNK_SAFETY * self._chunk_estimate(need_split) >= self.stop_at:
+                if (self.stop_at is not None
+                        and t_chunk + CHUNK_SAFETY * self._chunk_estimate(need_split) >= self.stop_at):
                     self.net_time += t_chunk - t
                     raise DeadlineReached(f"{len(items) - start} crops left at the deadline")
                 feat, xyz, msk = crop_tensors(self.features, self.xyz, part, self.hw, self.cfg.crop,

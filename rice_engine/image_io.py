@@ -192,10 +192,10 @@ def read_labels(path: PathLike) -> np.ndarray:
 def encode_png(arr: np.ndarray, compression: Optional[int] = None) -> bytes:
     """Encode uint8/uint16 H×W (or H×W×3 *BGR*) as PNG bytes.
 
-    ``compression`` None (default): OpenCV's own default (zlib level 1, run-length strategy), which
-    on a 640×480 label map or uncertainty map is about 3× faster than level 3 (0.8 vs 2.7 ms, 0.4 vs
-    1.5 ms; docs/performance.md) and no larger; 0–9 sets the zlib level (and OpenCV's filtering).
-    Lossless either way."""
+    ``compression`` None (default): OpenCV's default parameters, measured about 3× faster than an
+    explicit level 1 or 3 on a 640×480 label map or uncertainty map (0.8 vs 2.7 ms, 0.4 vs 1.5 ms;
+    docs/performance.md) and no larger, though slower to decode (1.6 vs 0.6 ms for the labels);
+    0–9 sets the zlib level. Lossless either way."""
     params = [] if compression is None else [cv2.IMWRITE_PNG_COMPRESSION, int(compression)]
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(arr), params)
     if not ok:

@@ -371,9 +371,8 @@ def _decode_frame(blobs: dict[str, Blob], opt: Any, s: Settings, labels_name: st
     """(frame, labels uint16 H×W, foreground bool H×W or None) from the image blobs; ``labels_name``
     is the labels part (``initial`` for refine, ``labels`` for score); labels None when they are not
     required and not sent (a part without bytes is refused either way)."""
-    for name in ("rgb", labels_name):
-        if name == labels_name and not labels_required and name not in blobs:
-            continue
+    required = ("rgb", labels_name) if labels_required or labels_name in blobs else ("rgb",)
+    for name in required:
         if name not in blobs or not len(blobs[name].data):
             raise InvalidRequest(name, "required")
     if "depth" not in blobs and "xyz" not in blobs:

@@ -85,7 +85,6 @@ class RefineCore:
         """A front end built (and handed over) the reply in ``encode_s`` (images, message, serialisation):
         for a refine (the one job whose engine is told the time left), teach the pool's reply budget what
         the tail after the engine cost (the way back from the worker + all of that)."""
-        timings.setdefault("encode", encode_s)
         if isinstance(req, DecodedRequest):
             self.pool.reply_budget.observe(req.frame.height * req.frame.width,
                                            timings.get("transfer_back", 0.0) + encode_s)

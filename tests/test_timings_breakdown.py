@@ -22,11 +22,6 @@ APIS = ["rest-json", "rest-protobuf", "grpc"]
 
 
 @pytest.fixture(scope="module")
-def server(stub_server):
-    return stub_server
-
-
-@pytest.fixture(scope="module")
 def frame():
     from service.testing import synthetic_frame
 
@@ -43,8 +38,8 @@ def _refine(srv, api: str, image_encoding: str = "auto", **kw):
 
 
 @pytest.mark.parametrize("api", APIS)
-def test_every_reply_carries_the_stages_and_they_make_the_round_trip(server, frame, api):
-    out = _refine(server, api, **frame)
+def test_every_reply_carries_the_stages_and_they_make_the_round_trip(stub_server, frame, api):
+    out = _refine(stub_server, api, **frame)
     t = out.timings
     for k in SERVER_STAGES + ("total", "engine", "client_encode", "wire", "client_decode", "round_trip"):
         assert k in t, f"{k} missing from {sorted(t)}"
@@ -104,9 +99,9 @@ def test_raw_sends_arrays_as_they_are_and_png_encodes_them(frame):
 
 
 @pytest.mark.parametrize("api", APIS)
-def test_raw_and_png_requests_get_the_same_answer(server, frame, api):
-    a = _refine(server, api, "raw", **frame)
-    b = _refine(server, api, "png", **frame)
+def test_raw_and_png_requests_get_the_same_answer(stub_server, frame, api):
+    a = _refine(stub_server, api, "raw", **frame)
+    b = _refine(stub_server, api, "png", **frame)
     assert np.array_equal(a.labels, b.labels)
     assert np.array_equal(a.uncertainty, b.uncertainty)
     assert a.objects == b.objects and a.score == b.score
@@ -118,7 +113,7 @@ def test_the_opencv_and_pillow_png_encoders_agree(frame, monkeypatch):
     arrays = [frame["rgb"], frame["initial"].astype(np.uint16), (frame["initial"] > 0).astype(np.uint8),
               np.dstack([frame["rgb"], frame["rgb"][..., :1]])]
     fast = [images.encode_png(a) for a in arrays]
-    monkeypatch.setattr(images, "_CV2", None)  # as on a machine without OpenCV
+    monkeypatch.setattr(images, "_cv2", lambda: None)  # as on a machine without OpenCV
     slow = [images.encode_png(a) for a in arrays]
     for a, f, s in zip(arrays, fast, slow):
         assert np.array_equal(images.decode_png(f), a) and np.array_equal(images.decode_png(s), a)

@@ -113,10 +113,6 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
     flat = [w for k in wins for w in wins[k]]
     flat_strict = [w for k in strict for w in strict[k]]
     mistakes = [w for k in KINDS for w in wins[k]]
-
-    def share(xs: list) -> float:
-        return float(np.mean(xs)) if xs else float("nan")
-
     groups = {g: {"kinds": {k: {"pairs": len(v), "truth_wins": share([a for a, _ in v]),
                                 "truth_wins_strict": share([b for _, b in v])} for k, v in kinds.items()},
                   "overall": {"pairs": sum(len(v) for v in kinds.values()),
@@ -126,17 +122,21 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
     return {"margin": p.margin_for("split"), "add_margin": p.margin_for("add"), "merge_margin": p.margin_for("merge"),
             "delete_margin": p.margin_for("delete"), "min_cut_step": p.min_cut_step, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
             "repeats": repeats,
-            "kinds": {k: {"pairs": len(v), "truth_wins": float(np.mean(v)) if v else float("nan"),
+            "kinds": {k: {"pairs": len(v), "truth_wins": share(v),
                           "truth_wins_strict": share(strict[k]),
                           "median_gap": float(np.median(gaps[k])) if gaps[k] else float("nan")}
                       for k, v in wins.items()},
             "improving_proposals": improving,
-            "overall": {"pairs": len(flat), "truth_wins": float(np.mean(flat)) if flat else float("nan"),
+            "overall": {"pairs": len(flat), "truth_wins": share(flat),
                         "truth_wins_strict": share(flat_strict)},
             "groups": groups,
-            "mistakes_overall": {"pairs": len(mistakes),
-                                 "truth_wins": float(np.mean(mistakes)) if mistakes else float("nan")},
+            "mistakes_overall": {"pairs": len(mistakes), "truth_wins": share(mistakes)},
             "spearman": float(rho), "per_frame": per_frame}
+
+
+def share(xs: list) -> float:
+    """The share of true values (nan for none)."""
+    return float(np.mean(xs)) if xs else float("nan")
 
 
 def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:

@@ -51,9 +51,9 @@ from rice_engine.types import RefineResult, ScoreResult
 
 from ..config import Settings
 from ..errors import (DeadlineExceeded, Draining, EngineFailed, EngineOutOfMemory, InvalidRequest, NoHealthyWorker,
-                     Overloaded, ServiceError, WorkerFailed)
-from .jobs import Job, RefineJob, as_job
+                      Overloaded, ServiceError, WorkerFailed)
 from ..metrics import PoolCollector, ServiceMetrics
+from .jobs import Job, RefineJob, as_job
 from .reply_budget import ReplyBudget
 from .transport import recv_msg, send_msg
 from .worker import worker_main

@@ -37,7 +37,7 @@ class ThreadGovernor:
         self._set = set_threads
         self._clock = clock
         self._reduced_at: Optional[float] = None
-        self.reductions = 0  # how often it went down to one thread (reported in the worker's logs)
+        self.reductions = 0  # how often it went down to one thread
 
     @property
     def active(self) -> bool:

@@ -39,7 +39,7 @@ CLIENT_BEFORE, CLIENT_AFTER = ("client_encode",), ("wire", "client_decode")
 STAGES = CLIENT_BEFORE + SERVER_STAGES + CLIENT_AFTER
 # stages that are the engine's own work (the overhead is the rest)
 ENGINE_STAGES = ("search", "post_search")
-REF_CACHE = Path(os.environ.get("RICE_CACHE", Path.home() / ".cache" / "rice")) / "bench-ref"
+REF_CACHE = Path.home() / ".cache" / "rice" / "bench-ref"
 
 
 def summarise(rows: list[dict[str, float]]) -> dict[str, Any]:

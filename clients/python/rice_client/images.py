@@ -7,6 +7,7 @@ Files named by path are sent as their bytes, untouched; the server decodes them.
 
 from __future__ import annotations
 
+import functools
 import io
 from typing import Any, Union
 
@@ -20,19 +21,14 @@ NPY_MAGIC = b"\x93NUMPY"
 COMPRESS_LEVEL = 1
 
 
+@functools.cache
 def _cv2() -> Any:
     """OpenCV when it is installed (it is not a requirement), else None."""
-    global _CV2
-    if _CV2 is False:
-        try:
-            import cv2
-        except ImportError:
-            cv2 = None
-        _CV2 = cv2
-    return _CV2
-
-
-_CV2: Any = False  # not looked up yet
+    try:
+        import cv2
+    except ImportError:
+        return None
+    return cv2
 
 
 def encode_png(a: np.ndarray) -> bytes:
