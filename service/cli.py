@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from rice_engine.cli import main as engine_main
+from rice_engine.commands import main as engine_main
 
 SERVICE_COMMANDS = [
     "service.serve_cli",   # rice serve

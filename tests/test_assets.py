@@ -169,10 +169,10 @@ def test_unfetchable_source_is_a_clear_error(tmp_path, monkeypatch, capsys):
     def fail(pkg, downloads, log=print):
         raise A.AssetError(f"cannot fetch {pkg.name}=={pkg.version} (PyPI): no matching distribution")
 
-    monkeypatch.setattr(A, "fetch_package", fail)
+    monkeypatch.setattr(A.build, "fetch_package", fail)  # where fetch_set looks it up
     res = A.run_assets(tmp_path, sets=["robosuite"], progress=False)
     assert "robosuite" in res["failed"] and "cannot fetch robosuite==1.5.2" in res["failed"]["robosuite"]
-    from rice_engine.cli import build_parser
+    from rice_engine.commands import build_parser
 
     args = build_parser().parse_args(["data", "assets", "--cache", str(tmp_path), "--only", "robosuite", "--no-progress"])
     assert args.func(args) == 1
@@ -462,7 +462,7 @@ def _table_contrast(folder):
 
 def test_realistic_without_assets_and_cli(tmp_path):
     pytest.importorskip("pybullet")
-    from rice_engine.cli import build_parser
+    from rice_engine.commands import build_parser
     from rice_engine.data import list_frames
 
     parser = build_parser()
@@ -487,7 +487,7 @@ def test_realistic_without_assets_and_cli(tmp_path):
 
 def test_comparison_sheet_with_real_frames(realistic_run, ycbv_root, tmp_path):
     from rice_engine import io
-    from rice_engine.cli import build_parser
+    from rice_engine.commands import build_parser
 
     out, _, _ = realistic_run
     sheet = tmp_path / "cmp.png"

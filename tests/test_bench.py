@@ -6,7 +6,7 @@ import json
 
 
 def test_bench_reference_case_cached_equals_uncached_and_is_faster(tmp_path):
-    from rice_engine.bench import format_report, run_bench
+    from rice_engine.commands.bench import format_report, run_bench
 
     r = run_bench(repeats=1, sweep=False, threads=2)
     ref = r["reference"]

@@ -1,4 +1,4 @@
-"""``rice eval`` and rice_engine.evaluate: file matching, label conventions, table, JSON."""
+"""``rice eval`` and rice_engine.commands.evaluate: file matching, label conventions, table, JSON."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from rice_engine import io
-from rice_engine.cli import main
-from rice_engine.evaluate import (
+from rice_engine.commands import main
+from rice_engine.commands.evaluate import (
     detect_gt_format,
     evaluate_folders,
     format_table,

@@ -8,7 +8,7 @@ import argparse
 import pytest
 import torch
 
-from rice_engine.bench import _size, bench_scene, count_flops
+from rice_engine.commands.bench import _size, bench_scene, count_flops
 from rice_engine.refiner import Refiner
 
 

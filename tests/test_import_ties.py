@@ -8,7 +8,9 @@
   there and ``geometry`` re-exports it);
 - the metrics module knows nothing of the pool (the pool registers a ``PoolCollector``);
 - no module of the project is named like a standard-library one (``rice_engine.io`` is ``image_io``,
-  still reachable as the attribute ``rice_engine.io``).
+  still reachable as the attribute ``rice_engine.io``);
+- the engine's commands sit apart from the method (issue 27, item 4): every ``rice`` subcommand the engine
+  defines is a module of ``rice_engine/commands/``, and nothing else under ``rice_engine/`` imports one.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import ast
 import sys
 from pathlib import Path
+from typing import Iterable
 
 import pytest
 
@@ -152,3 +155,42 @@ def test_the_server_imports_no_tool():
     users = {m for m, ts in graph.items() if any(t.startswith("service.tools") for t in ts)
              and not m.startswith("service.tools")}
     assert users == set(), users
+
+
+# engine commands that still live beside what they drive (rice_engine/train/ is edited elsewhere); no new one
+STILL_OUTSIDE_COMMANDS = {"rice_engine.train.cli"}
+
+
+def engine_commands() -> list[str]:
+    """The modules the ``rice`` dispatcher registers (``ENGINE_COMMANDS`` in rice_engine/commands/__init__.py)."""
+    tree = ast.parse((REPO / "rice_engine" / "commands" / "__init__.py").read_text())
+    (listed,) = [ast.literal_eval(n.value) for n in tree.body if isinstance(n, ast.Assign)
+                 and any(isinstance(t, ast.Name) and t.id == "ENGINE_COMMANDS" for t in n.targets)]
+    return listed
+
+
+def command_importers(graph: dict[str, set[str]], commands: Iterable[str]) -> dict[str, list[str]]:
+    """Modules of ``rice_engine`` that are no command but import one: {module: [the commands it imports]}."""
+    commands = set(commands)
+    return {m: sorted(ts & commands) for m, ts in graph.items()
+            if m.startswith("rice_engine") and m not in commands and ts & commands}
+
+
+def test_every_engine_command_is_in_the_commands_package():
+    listed = engine_commands()
+    outside = {m for m in listed if not m.startswith("rice_engine.commands.")}
+    assert outside == STILL_OUTSIDE_COMMANDS, f"commands outside rice_engine/commands/: {sorted(outside)}"
+    assert all((REPO / Path(*m.split("."))).with_suffix(".py").is_file() for m in listed), listed
+
+
+def test_the_method_imports_no_command():
+    """The method, the data and training code and the utilities (viz, image_io, metrics …) import no command:
+    ``rice_engine.commands`` (the dispatcher) and its modules, and whatever else the dispatcher lists."""
+    graph = _import_graph()
+    commands = {m for m in graph if m == "rice_engine.commands" or m.startswith("rice_engine.commands.")}
+    commands |= set(engine_commands())
+    assert command_importers(graph, commands) == {}
+    # the check can fail: a method module that imports a command's helpers
+    bench = "rice_engine.commands.bench"
+    toy = {"rice_engine.tree": {bench}, bench: {"rice_engine.tree"}, "service.tools.bench": {bench}}
+    assert command_importers(toy, {bench}) == {"rice_engine.tree": [bench]}

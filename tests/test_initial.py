@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from rice_engine import Frame, InputError, Intrinsics, io
+from rice_engine.commands.segment import register
 from rice_engine.data.noise import augment_frame
 from rice_engine.geometry import fit_table_plane, valid_mask
-from rice_engine.initial import overlay, register, segment
+from rice_engine.initial import overlay, segment
 from rice_engine.metrics import frame_metrics
 
 # --------------------------------------------------------------------------- synthetic scenes

@@ -145,7 +145,8 @@ def _flags(command: str) -> set[str]:
     """The RefineParams fields a ``rice`` subcommand has a flag for."""
     import importlib
 
-    module = {"client": "service.tools.client_cli", "refine": "rice_engine.refine_cli", "eval": "rice_engine.evaluate"}
+    module = {"client": "service.tools.client_cli", "refine": "rice_engine.commands.refine",
+              "eval": "rice_engine.commands.evaluate"}
     parser = argparse.ArgumentParser(prog="rice")
     sub = parser.add_subparsers(dest="command")
     importlib.import_module(module[command]).register(sub)

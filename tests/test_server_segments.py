@@ -22,7 +22,7 @@ APIS = ["rest-multipart", "rest-protobuf", "grpc"]
 
 @pytest.fixture(scope="module")
 def scene():
-    from rice_engine.bench import bench_scene
+    from rice_engine.commands.bench import bench_scene
 
     frame, _ = bench_scene(6, 2, 240, 320)
     i = frame.intrinsics

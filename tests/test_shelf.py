@@ -244,7 +244,7 @@ def test_shelf_test_split_uses_held_out_objects(tmp_path):
 
 
 def test_cli_synth_shelf(tmp_path):
-    from rice_engine.cli import build_parser
+    from rice_engine.commands import build_parser
 
     args = build_parser().parse_args(["data", "synth", "--style", "shelf", "--scenes", "1", "--views", "1",
                                       "--width", "160", "--height", "120", "--assets", "none", "--no-progress",

@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("pybullet")
 
 from rice_engine import io  # noqa: E402
-from rice_engine.cli import build_parser  # noqa: E402
+from rice_engine.commands import build_parser  # noqa: E402
 from rice_engine.data import list_frames, read_frame  # noqa: E402
 from rice_engine.data import noise  # noqa: E402
 from rice_engine.data.scenes import run_synth  # noqa: E402

@@ -28,7 +28,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from rice_engine.bench import bench_scene
+from rice_engine.commands.bench import bench_scene
 from rice_engine.data.perturb import simulate_initial
 
 from ..codecs import SERVER_STAGES

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from .types import add_param_flags, param_specs, params_from_flags
+from ..types import add_param_flags, param_specs, params_from_flags
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,9 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import image_io as io
-    from .refiner import Refiner
-    from .types import Frame, InputError, RefineParams
+    from .. import image_io as io
+    from ..refiner import Refiner
+    from ..types import Frame, InputError, RefineParams
 
     try:
         rgb = io.read_rgb(args.rgb)
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
         if args.initial:
             initial = io.read_labels(args.initial)
         else:
-            from .initial import segment
+            from ..initial import segment
 
             initial = segment(frame)
         fg = io.read_labels(args.foreground) > 0 if args.foreground else None
@@ -58,13 +58,13 @@ def run(args: argparse.Namespace) -> int:
     (out / "uncertainty.png").write_bytes(io.encode_uncertainty(res.uncertainty))
     summary = res.summary()
     if args.gt:
-        from .metrics import frame_metrics
+        from ..metrics import frame_metrics
 
         gt = io.read_labels(args.gt)
         summary["metrics"] = {"initial": frame_metrics(initial, gt), "refined": frame_metrics(res.labels, gt)}
     (out / "result.json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.viz:
-        from .viz import refinement_figure, save_rgb
+        from ..viz import refinement_figure, save_rgb
 
         gt = io.read_labels(args.gt) if args.gt else None
         save_rgb(out / "overlay.png", refinement_figure(rgb, initial, res.labels, res.uncertainty, gt,

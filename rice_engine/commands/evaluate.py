@@ -38,11 +38,11 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .data.frame_format import META
-from .data.loaders import read_label_png
-from .types import RefineParams
-from .metrics import METRIC_KEYS, frame_metrics, mean_metrics
-from .types import InputError
+from ..data.frame_format import META
+from ..data.loaders import read_label_png
+from ..types import RefineParams
+from ..metrics import METRIC_KEYS, frame_metrics, mean_metrics
+from ..types import InputError
 
 GT_FORMATS: tuple[str, ...] = ("auto", "labels", "ycbv", "ocid", "osd")
 GT_NAME = "labels.png"
@@ -294,7 +294,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_experiments(args: argparse.Namespace) -> int:
-    from .experiments import EXPERIMENTS, markdown, run_experiments
+    from ..experiments import EXPERIMENTS, markdown, run_experiments
 
     names = EXPERIMENTS if args.experiment == "all" else tuple(n.strip() for n in args.experiment.split(","))
     bad = [n for n in names if n not in EXPERIMENTS]

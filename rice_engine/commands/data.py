@@ -1,4 +1,5 @@
-"""``rice data synth`` (generate synthetic scenes) and ``rice data preview`` (contact sheet)."""
+"""``rice data synth`` (generate synthetic scenes), ``rice data assets`` (fill the asset cache) and ``rice data preview``
+(contact sheet)."""
 
 from __future__ import annotations
 
@@ -13,13 +14,13 @@ OBJECT_COUNTS = {"default": (20, 30), "realistic": (5, 15), "shelf": (4, 12)}
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from .scenes import run_synth
-    from .synth import SynthConfig
+    from ..data.scenes import run_synth
+    from ..data.synth import SynthConfig
 
     lo, hi = OBJECT_COUNTS[args.style]
     extra = {}
     if args.style != "default":
-        from .assets import MANIFEST, default_cache
+        from ..data.assets import MANIFEST, default_cache
 
         extra = dict(style=args.style, assets=args.assets, sensors=tuple(args.sensor) if args.sensor else None,
                      camouflage=args.camouflage)
@@ -45,7 +46,7 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _assets(args: argparse.Namespace) -> int:
-    from .assets import AssetError, default_cache, run_assets
+    from ..data.assets import AssetError, default_cache, run_assets
 
     try:
         res = run_assets(Path(args.cache) if args.cache else default_cache(), sets=args.only or None, force=args.force,
@@ -62,8 +63,8 @@ def _assets(args: argparse.Namespace) -> int:
 
 
 def _preview(args: argparse.Namespace) -> int:
-    from .perturb import PROFILES
-    from .preview import write_comparison_sheet, write_contact_sheet
+    from ..data.perturb import PROFILES
+    from ..data.preview import write_comparison_sheet, write_contact_sheet
 
     if args.compare:
         out = write_comparison_sheet(Path(args.dir), Path(args.compare), Path(args.out), frames=args.frames,

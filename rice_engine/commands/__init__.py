@@ -1,8 +1,9 @@
-"""The engine's subcommands of the ``rice`` command line.
+"""The engine's subcommands of the ``rice`` command line, apart from the method.
 
-Each command lives in its own module, which exposes ``register(subparsers)``
+Each command lives in its own module of this package, which exposes ``register(subparsers)``
 adding one subparser whose ``func`` default runs it. Modules are listed here,
 so one file names every command; ``service.cli`` adds the service's own.
+Nothing else under ``rice_engine/`` imports a command (tests/test_import_ties.py).
 """
 
 from __future__ import annotations
@@ -11,12 +12,12 @@ import argparse
 import importlib
 
 ENGINE_COMMANDS = [
-    "rice_engine.evaluate",       # rice eval
-    "rice_engine.data.cli",       # rice data synth | preview
-    "rice_engine.refine_cli",     # rice refine
-    "rice_engine.initial",        # rice segment
-    "rice_engine.train.cli",      # rice train
-    "rice_engine.bench",          # rice bench
+    "rice_engine.commands.evaluate",  # rice eval
+    "rice_engine.commands.data",      # rice data synth | assets | preview
+    "rice_engine.commands.refine",    # rice refine
+    "rice_engine.commands.segment",   # rice segment
+    "rice_engine.train.cli",          # rice train (still beside the trainer)
+    "rice_engine.commands.bench",     # rice bench
 ]
 
 

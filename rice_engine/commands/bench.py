@@ -23,7 +23,7 @@ from typing import Any, Optional
 import cv2
 import numpy as np
 
-from .types import Frame, Intrinsics, RefineParams
+from ..types import Frame, Intrinsics, RefineParams
 
 STAGES = ("backbone", "foreground", "graph", "encoder", "split_sampling", "deletenet", "sgsnet", "uncertainty")
 
@@ -165,8 +165,8 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
               threads: Optional[int] = None, device: str = "cpu", threshold: Optional[float] = None,
               size: tuple[int, int] = (640, 480)) -> dict[str, Any]:
     """``size``: (width, height) of the reference frame."""
-    from .data.perturb import simulate_initial
-    from .refiner import Refiner
+    from ..data.perturb import simulate_initial
+    from ..refiner import Refiner
 
     refiner = Refiner.load(weights, device=device, threads=threads)
     refiner.sync_timers = True  # each stage's GPU time is charged to that stage
