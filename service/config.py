@@ -49,7 +49,7 @@ class Settings(BaseSettings):
     torch_threads: int = Field(0, ge=0, le=256, description="torch threads per CPU worker (0 = cores / workers)")
     thread_governor: bool = Field(True, description="a CPU worker whose cores another process keeps busy runs "
                                                     "with one torch thread until they are free again "
-                                                    "(service/runtime/thread_governor.py)")
+                                                    "(ThreadGovernor in service/runtime/worker.py)")
     engine: str = Field(DEFAULT_ENGINE, description="module:Class whose .load(weights=, device=) returns the refiner")
     weights: Optional[str] = Field(None, description="checkpoint path (default: the shipped weights)")
     load_timeout_s: float = Field(300.0, gt=0, description="a worker that has not loaded by then is replaced")

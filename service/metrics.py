@@ -92,6 +92,11 @@ class ServiceMetrics:
                                      buckets=SIZE_BUCKETS, registry=r)
         ProcessCollector(registry=r)  # the API process's own process_resident_memory_bytes, cpu, fds
 
+    def observe_request(self, api: str, route: str, status: str, seconds: float) -> None:
+        """One answered request of either front end (``api``: rest | grpc)."""
+        self.requests.labels(api, route, status).inc()
+        self.latency.labels(api, route).observe(seconds)
+
     def observe_result(self, result) -> None:
         """Record the tree size and partial flag of a RefineResult."""
         self.tree_nodes.observe(result.stats.nodes)

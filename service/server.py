@@ -25,9 +25,9 @@ import uvicorn
 
 from .api import create_app
 from .config import Settings
-from .core import RefineCore
-from .grpc_server import GrpcServer
+from .grpc import GrpcServer
 from .metrics import ServiceMetrics
+from .pipeline.core import RefineCore
 from .runtime.pool import WorkerPool
 
 log = logging.getLogger("rice.server")

@@ -22,7 +22,7 @@ import rice_engine
 from rice_engine.data import read_frame
 from service.client import GrpcClient, RestClient
 from service.config import Settings
-from service.runtime.reply_budget import ReplyBudget
+from service.runtime.pool import ReplyBudget
 from service.server import ThreadedServer
 from service.testing import fault_seed, synthetic_frame
 

@@ -30,11 +30,11 @@ from hypothesis import strategies as st
 
 from rice_engine import io as rio
 from rice_engine.types import InputError, RefineParams
-from service.codecs import Blob, DecodedRequest, decode_request, parse_options
+from service.pipeline.operations import Blob, DecodedRequest, decode_request, parse_options
 from service.config import Settings
 from service.errors import InvalidRequest
-from service.grpc_server import Undecodable, parse_request
-from service.proto_codec import parse_request_bytes, request_parts
+from service.grpc.server import Undecodable, parse_request
+from service.pipeline.proto import parse_request_bytes, request_parts
 from service.testing import synthetic_frame
 from helpers import ServeProcess
 

@@ -97,7 +97,7 @@ def test_moved_names_stay_importable():
 
 # modules that still share a standard-library name; inside their package they shadow nothing (absolute imports),
 # and renaming them is left open (issue 27: types.py is the name DESIGN.md gives the data types). No new one.
-STILL_NAMED_LIKE_STDLIB = {"rice_engine/types.py", "rice_engine/ops/select.py", "service/codecs.py"}
+STILL_NAMED_LIKE_STDLIB = {"rice_engine/types.py", "rice_engine/ops/select.py"}
 
 
 def test_no_module_is_named_like_the_standard_library():

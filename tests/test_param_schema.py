@@ -1,9 +1,9 @@
 """One parameter schema: ``RefineParams`` (rice_engine/types.py, its field metadata: ``param_specs()``) is the
 single declaration of every tree / budget parameter, and every surface that carries one is held to it here.
 
-Surfaces: the REST model (``codecs.TreeIn`` / ``BudgetIn`` / ``OptionsIn.seed``, with their ranges) and the
-error-path map ``codecs._PARAM_PATH``; the proto (``rice.v1.TreeParams`` / ``Budget`` / ``RefineRequest.seed``,
-with field types and presence) and the server's mapping of it (``proto_codec._TREE`` / ``_BUDGET``); the light
+Surfaces: the REST model (``pipeline.operations.TreeIn`` / ``BudgetIn`` / ``OptionsIn.seed``, with their ranges)
+and the error-path map ``operations._PARAM_PATH``; the proto (``rice.v1.TreeParams`` / ``Budget`` / ``RefineRequest.seed``,
+with field types and presence) and the server's mapping of it (``pipeline.proto._TREE`` / ``_BUDGET``); the light
 client (``rice_client.TREE_FIELDS`` / ``BUDGET_FIELDS`` / ``_ENGINE_ONLY``, and what ``build_options`` and
 ``build_request`` make of each field); the CLI flags of ``rice client``, ``rice refine`` and ``rice eval``; the
 /ui viewer's form (the page GET /ui serves, with its inputs' min / max). The REST model, the proto mapping,
@@ -68,14 +68,14 @@ def test_the_engine_enforces_the_declared_range(spec):
 
 # --------------------------------------------------------------------------- what each surface carries
 def _rest() -> dict[str, set[str]]:
-    from service import codecs
+    from service.pipeline import operations as codecs
 
     return {"tree": set(codecs.TreeIn.model_fields), "budget": set(codecs.BudgetIn.model_fields),
             "top": TOP & set(codecs.OptionsIn.model_fields)}
 
 
 def _rest_paths() -> dict[str, set[str]]:
-    from service import codecs
+    from service.pipeline import operations as codecs
 
     out: dict[str, set[str]] = {"tree": set(), "budget": set(), "top": set()}
     for name, path in codecs._PARAM_PATH.items():
@@ -93,10 +93,10 @@ def _proto() -> dict[str, set[str]]:
             "top": TOP & {f.name for f in pb.RefineRequest.DESCRIPTOR.fields}}
 
 
-def _proto_codec() -> dict[str, set[str]]:
-    from service import proto_codec
+def _server_proto() -> dict[str, set[str]]:
+    from service.pipeline import proto
 
-    return {"tree": set(proto_codec._TREE) | {"ops"}, "budget": set(proto_codec._BUDGET), "top": TOP}
+    return {"tree": set(proto._TREE) | {"ops"}, "budget": set(proto._BUDGET), "top": TOP}
 
 
 def _client() -> dict[str, set[str]]:
@@ -195,7 +195,7 @@ SURFACES = {
     "rest-model": (_rest, WIRE),
     "rest-error-paths": (_rest_paths, WIRE),
     "proto": (_proto, WIRE),
-    "proto-codec": (_proto_codec, WIRE),
+    "proto-codec": (_server_proto, WIRE),
     "client-fields": (_client, WIRE),
     "client-build": (_client_built, WIRE),
     "ui-form": (_ui, WIRE),
@@ -227,7 +227,7 @@ def test_every_cli_carries_its_fields(command):
 
 # --------------------------------------------------------------------------- ranges and types agree
 def test_rest_ranges_are_the_schema_ranges():
-    from service import codecs
+    from service.pipeline import operations as codecs
 
     for s in SPECS:
         if s.wire is None or s.kind not in ("int", "float"):

@@ -13,10 +13,10 @@ import pytest
 
 from rice_engine import image_io as rio
 from rice_engine.types import Frame, Intrinsics, RefineParams, RefineResult, ScoreResult
-from service import codecs
-from service.codecs import REFINE, SCORE, Blob, DecodedRequest, DecodedScoreRequest, decode_request, parse_options
+from service.pipeline import operations as codecs
+from service.pipeline.operations import REFINE, SCORE, Blob, DecodedRequest, DecodedScoreRequest, decode_request, parse_options
 from service.config import Settings
-from service.core import ApiKeyCheck
+from service.pipeline.core import ApiKeyCheck
 from service.runtime.jobs import RefineJob, ScoreJob, as_job
 from service.testing import StubRefiner, synthetic_frame
 
@@ -86,10 +86,25 @@ def test_one_api_key_check(headers, ok):
 
 
 def test_both_front_ends_use_the_one_check():
-    from service.api.middleware import ObserveMiddleware
-    from service.grpc_server import ApiKeyInterceptor
+    from service.api.deps import ObserveMiddleware
+    from service.grpc.server import ApiKeyInterceptor
     from service.metrics import ServiceMetrics
 
     mw = ObserveMiddleware(None, Settings(api_key="k3y"), ServiceMetrics())
     ic = ApiKeyInterceptor("k3y", public_health=True)
     assert type(mw.auth) is ApiKeyCheck and type(ic.auth) is ApiKeyCheck
+
+
+def test_the_worker_process_stays_light():
+    """What a worker process imports (its loop, the jobs it unpickles and the pipe framing, its logging) brings
+    no web stack, no protobuf and no torch (the engine brings torch)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys, service.runtime.worker, service.runtime.jobs, service.logs\n"
+            "print(' '.join(sorted({m.split('.')[0] for m in sys.modules})))")
+    loaded = set(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                cwd=Path(__file__).resolve().parents[1]).stdout.split())
+    assert "service" in loaded
+    assert loaded & {"fastapi", "starlette", "uvicorn", "grpc", "google", "pydantic", "prometheus_client", "torch"} == set()

@@ -18,7 +18,7 @@ from service.errors import (DeadlineExceeded, Draining, EngineFailed, EngineOutO
                             NoHealthyWorker, Overloaded, WorkerFailed)
 from service.runtime.pool import WorkerPool
 from service.testing import fault_seed, synthetic_frame
-from service.runtime.transport import recv_msg, send_msg
+from service.runtime.jobs import recv_msg, send_msg
 from helpers import wait_for
 
 STUB = "service.testing:StubRefiner"
@@ -93,7 +93,7 @@ def full_strength(pool, timeout=10.0) -> bool:
     return wait_for(lambda: pool.ready_count == pool.size and pool.ready, timeout)
 
 
-# --------------------------------------------------------------------------- transport
+# --------------------------------------------------------------------------- the pipe framing (jobs.py)
 def test_transport_sends_arrays_out_of_band() -> None:
     a, b = get_context("spawn").Pipe()
     sizes: list[int] = []

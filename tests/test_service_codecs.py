@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from rice_engine import io as rio
-from service import codecs
-from service.codecs import Blob, decode_request, parse_options
+from service.pipeline import operations as codecs
+from service.pipeline.operations import Blob, decode_request, parse_options
 from service.config import Settings
 from service.errors import InvalidRequest
 from service.testing import synthetic_frame
@@ -138,7 +138,7 @@ def test_acceptance_rules_reach_refine_params_from_json_and_protobuf() -> None:
     """tree.margin / add_margin / merge_margin / delete_margin / min_cut_step: unset stays None (the checkpoint's value), a value (0 too) arrives;
     split_pool and foreground_gate: unset is the engine's default."""
     from rice_client import build_request
-    from service.proto_codec import request_parts
+    from service.pipeline.proto import request_parts
 
     rules = {"margin": -0.25, "add_margin": 0.5, "merge_margin": 0.0, "delete_margin": 0.75, "min_cut_step": 0.0,
              "split_pool": 3, "foreground_gate": 0.0}

@@ -1,4 +1,4 @@
-"""The CPU worker's thread governor (service/runtime/thread_governor.py): one torch thread while another
+"""The CPU worker's thread governor (``ThreadGovernor`` in service/runtime/worker.py): one torch thread while another
 process keeps the cores busy, the full team again after a probe finds them free; and in a real
 server, a worker beside a CPU hog goes down to one thread."""
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.runtime.thread_governor import ThreadGovernor
+from service.runtime.worker import ThreadGovernor
 
 
 class Clock:

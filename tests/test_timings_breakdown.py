@@ -16,7 +16,7 @@ from rice_client import GrpcClient, RestClient
 from rice_client.client import is_local_target, prepare_images, resolve_image_encoding
 from rice_engine.types import RefineResult
 from service.tools import bench
-from service.codecs import SERVER_STAGES, timings
+from service.pipeline.operations import SERVER_STAGES, timings
 
 APIS = ["rest-json", "rest-protobuf", "grpc"]
 

@@ -9,10 +9,10 @@ import rice_engine
 from typing import Optional
 
 from ..config import Settings
-from ..core import RefineCore
 from ..metrics import ServiceMetrics
+from ..pipeline.core import RefineCore
 from ..runtime.pool import WorkerPool
-from .middleware import ObserveMiddleware
+from .deps import ObserveMiddleware
 from .problems import install_handlers
 from .routes import MOUNTS, ROUTERS
 

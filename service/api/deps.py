@@ -1,7 +1,15 @@
-"""What the routes share: the app's settings / pool / core / metrics as dependencies, content
-negotiation, body reading, multipart parsing, disconnect watching, and :func:`handle`, the one
-REST handler of every operation (refine, score): wire format → typed request → the shared
-pipeline (``core``) → typed result → wire format."""
+"""What every REST request passes outside its route module (``routes/``), in the order it passes it:
+
+- :class:`ObserveMiddleware` (pure ASGI, around every request: keeps disconnects visible): the request
+  id, the API-key check (``pipeline.core.ApiKeyCheck``), then, on the way out, one log line and the
+  metrics;
+- the app's settings / pool / core / metrics as dependencies;
+- :func:`handle`, the one REST handler of every operation (refine, score): content negotiation,
+  body reading (multipart parts + a JSON ``params`` part, or a protobuf body), the shared pipeline
+  (``pipeline.core``), disconnect watching, the reply in the negotiated type.
+
+A route module declares its route (path, OpenAPI text) and calls :func:`handle` with its operation.
+"""
 
 from __future__ import annotations
 
@@ -16,21 +24,90 @@ from fastapi.responses import JSONResponse, Response
 from starlette.datastructures import Headers, UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 
-from .. import codecs
-from ..codecs import Blob, Operation
 from ..config import Settings
-from ..core import RefineCore
-from ..errors import InvalidRequest
+from ..errors import InvalidRequest, Unauthenticated
 from ..logs import request_id_var
 from ..metrics import ServiceMetrics
+from ..pipeline import operations
+from ..pipeline.core import ApiKeyCheck, RefineCore
+from ..pipeline.operations import Blob, Decoded, Operation, new_request_id
+from ..pipeline.proto import parse_request_bytes, request_parts, response_message
 from ..runtime.pool import WorkerPool
-from ..proto_codec import parse_request_bytes, request_parts, response_message
+from .problems import problem_response
 
 log = logging.getLogger("rice.api")
 
 PROTOBUF = "application/x-protobuf"
 BODY_TYPES = ("multipart/form-data", PROTOBUF, "application/protobuf")
 
+
+# --------------------------------------------------------------------------- around every request
+PUBLIC_PATHS = {"/healthz", "/readyz", "/metrics"}
+DOC_PATHS = {"/docs", "/docs/oauth2-redirect", "/openapi.json", "/ui", "/ui/"}
+# the docs' and the viewer's static files and the bundled demo frame: public like the docs (the viewer then
+# sends the key the user types with every API call)
+DOC_PREFIXES = ("/docs/assets/", "/ui/assets/", "/ui/demo/")
+KNOWN_ROUTES = {"/v1/refine", "/v1/score", "/v1/models", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json",
+                "/ui"}
+
+
+class ObserveMiddleware:
+    def __init__(self, app, settings: Settings, metrics: ServiceMetrics):
+        self.app = app
+        self.settings = settings
+        self.metrics = metrics
+        self.auth = ApiKeyCheck(settings.api_key)
+
+    def _authorized(self, headers: Headers, path: str) -> bool:
+        if self.settings.public_probes and (path in PUBLIC_PATHS or path in DOC_PATHS
+                                            or path.startswith(DOC_PREFIXES)):
+            return True
+        return self.auth.allows(headers.get)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        headers = Headers(scope=scope)
+        try:
+            rid = new_request_id(headers.get("x-request-id"), "X-Request-Id")
+            bad_rid = None
+        except InvalidRequest as e:
+            rid, bad_rid = new_request_id(), e
+        scope.setdefault("state", {})["request_id"] = rid
+        token = request_id_var.set(rid)
+        status = [500]
+
+        async def send_wrapper(msg):
+            if msg["type"] == "http.response.start":
+                status[0] = msg["status"]
+                msg = dict(msg)
+                msg["headers"] = list(msg.get("headers", [])) + [
+                    (b"x-request-id", str(scope["state"].get("request_id", rid)).encode())]
+            await send(msg)
+
+        path = scope.get("path", "")
+        try:
+            if bad_rid is not None:
+                await problem_response(bad_rid)(scope, receive, send_wrapper)
+            elif not self._authorized(headers, path):
+                await problem_response(Unauthenticated("missing or wrong API key (X-API-Key or "
+                                                       "Authorization: Bearer)"))(scope, receive, send_wrapper)
+            else:
+                await self.app(scope, receive, send_wrapper)
+        finally:
+            route = scope.get("route")
+            label = getattr(route, "path", None) or (path if path in KNOWN_ROUTES else "other")
+            dt = time.perf_counter() - t0
+            self.metrics.observe_request("rest", label, str(status[0]), dt)
+            if label not in PUBLIC_PATHS:
+                log.info("http request", extra={"method": scope.get("method"), "path": path, "status": status[0],
+                                                "latency_ms": round(dt * 1000, 2),
+                                                "request_id": scope["state"].get("request_id", rid)})
+            request_id_var.reset(token)
+
+
+# --------------------------------------------------------------------------- dependencies
 
 def get_settings(request: Request) -> Settings:
     return request.app.state.settings
@@ -54,6 +131,7 @@ CoreDep = Annotated[RefineCore, Depends(get_core)]
 MetricsDep = Annotated[ServiceMetrics, Depends(get_metrics)]
 
 
+# --------------------------------------------------------------------------- one handler of every operation
 def negotiate(accept: Optional[str], allowed: tuple[str, ...] = ("json", "protobuf", "png")) -> str:
     """The response type for an Accept header, among ``allowed`` (json | protobuf | png); raises 406."""
     if not accept:
@@ -115,7 +193,7 @@ async def read_body(request: Request, limit: int) -> bytes:
 
 
 async def parse_multipart(headers: Headers, body: bytes, max_part: int,
-                          image_fields: tuple[str, ...] = codecs.IMAGE_FIELDS) -> tuple[dict[str, Blob], Any]:
+                          image_fields: tuple[str, ...] = operations.IMAGE_FIELDS) -> tuple[dict[str, Blob], Any]:
     """(image blobs by part name, the decoded JSON ``params`` part or {})."""
     async def stream():
         yield body
@@ -162,7 +240,7 @@ async def read_request(request: Request, settings: Settings, op: Operation) -> t
     body = await read_body(request, settings.max_payload_bytes)
     if ctype == "multipart/form-data":
         blobs, params = await parse_multipart(request.headers, body, settings.max_payload_bytes, op.image_fields)
-        return blobs, codecs.parse_options(params, prefix="params.", model=op.options_model), "params."
+        return blobs, operations.parse_options(params, prefix="params.", model=op.options_model), "params."
     blobs, options = request_parts(parse_request_bytes(body, op))
     return blobs, options, ""
 
@@ -184,20 +262,20 @@ async def handle(request: Request, settings: Settings, core: RefineCore, op: Ope
         log.info("client went away; request cancelled")
         return Response(status_code=499)
     timings["read"], timings["decode"] = t_read - t0, t_dec - t_read
-    t_enc = time.perf_counter()
+    return await core.reply(req, timings, lambda: _reply(want, result, req, timings, t0))
+
+
+def _reply(want: str, result: Any, req: Decoded, timings: dict[str, float], started: float) -> Response:
+    """The reply in the negotiated type: JSON, protobuf, or for refine a bare labels PNG. CPU-bound."""
     if want == "png":  # refine only (op.replies)
-        data = await asyncio.to_thread(codecs.encode_outputs, result, ("labels",), "png")
-        reply = Response(data["labels"].data, media_type="image/png", headers={
+        data = operations.encode_outputs(result, ("labels",), "png")
+        return Response(data["labels"].data, media_type="image/png", headers={
             "X-Rice-Partial": str(result.partial).lower(), "X-Rice-Num-Objects": str(len(result.objects)),
             "X-Rice-Score": f"{result.score:.6g}", "X-Rice-Model-Version": result.model_version,
             "X-Rice-Notes": json.dumps(req.notes + list(result.notes))})
-    elif want == "protobuf":
-        msg = await asyncio.to_thread(response_message, result, req, timings, t0)
-        reply = Response(msg.SerializeToString(), media_type=PROTOBUF)
-    else:
-        reply = JSONResponse(await asyncio.to_thread(codecs.reply_json, result, req, timings, t0))  # renders here
-    core.reply_sent(req, timings, time.perf_counter() - t_enc)
-    return reply
+    if want == "protobuf":
+        return Response(response_message(result, req, timings, started).SerializeToString(), media_type=PROTOBUF)
+    return JSONResponse(operations.reply_json(result, req, timings, started))
 
 
 class ClientGone(Exception):

@@ -34,6 +34,19 @@ class Problem(BaseModel):
 
 
 ERR = {"model": Problem, "content": {PROBLEM: {}}}
+# the errors every operation's route (refine, score) may answer, as OpenAPI ``responses`` entries
+OPERATION_ERRORS = {400: "bad input; `field` names it", 401: "missing or wrong API key",
+                    413: "payload or image over the server limits",
+                    415: "not multipart/form-data or application/x-protobuf",
+                    429: "queue full; retry after Retry-After seconds",
+                    503: "no healthy worker, or shutting down; retry (elsewhere)"}
+
+
+def operation_errors(own: dict[int, str]) -> dict[int, dict]:
+    """The ``responses`` entries of an operation's route: :data:`OPERATION_ERRORS` and its ``own``
+    (status → description), in status order."""
+    described = {**OPERATION_ERRORS, **own}
+    return {status: {**ERR, "description": described[status]} for status in sorted(described)}
 
 
 def problem_response(err: ServiceError, request: Optional[Request] = None) -> JSONResponse:

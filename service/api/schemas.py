@@ -7,7 +7,7 @@ from typing import Any, Optional
 
 from pydantic import BaseModel, Field
 
-from .. import codecs
+from ..pipeline import operations
 from .deps import PROTOBUF
 
 
@@ -109,7 +109,7 @@ REFINE_OPENAPI = {
         "content": {
             "multipart/form-data": _multipart("initial", "uint8/uint16 label PNG; without it the server's classical "
                                               "segmenter makes one", ["rgb"],
-                                              codecs.PARAMS_EXAMPLE, "RefineOptions"),
+                                              operations.PARAMS_EXAMPLE, "RefineOptions"),
             PROTOBUF: {"schema": {"type": "string", "format": "binary",
                                   "description": "a serialized rice.v1.RefineRequest"}},
         },
@@ -121,7 +121,7 @@ SCORE_OPENAPI = {
         "required": True,
         "content": {
             "multipart/form-data": _multipart("labels", "uint8/uint16 label PNG: the segmentation to score",
-                                              ["rgb", "labels"], codecs.SCORE_PARAMS_EXAMPLE,
+                                              ["rgb", "labels"], operations.SCORE_PARAMS_EXAMPLE,
                                               "ScoreOptions (intrinsics, depth_scale, min_size, deadline_ms, "
                                               "request_id)"),
             PROTOBUF: {"schema": {"type": "string", "format": "binary",

@@ -1,3 +1,4 @@
-"""The worker runtime: the pool (bounded queue, admission, deadlines, retries, worker processes), the
-worker process's loop, the pipe framing between them, the typed jobs they run, the reply budget and the
-thread governor. The front ends reach it only through ``service.core``."""
+"""The worker runtime, in three modules: ``pool`` (bounded queue, admission, deadlines and the reply's
+share of them, retries, the worker processes), ``worker`` (the worker process's loop and its thread
+governor) and ``jobs`` (what crosses the pipe between them: the typed jobs and the pipe framing). The
+front ends run requests on it only through ``service.pipeline.core``."""

@@ -1,17 +1,28 @@
-"""The typed jobs the pool queues and a worker runs: one dataclass per operation.
+"""What crosses the pipe between the API process and a worker, and how.
 
-A front end decodes a request into a typed request (``codecs``), the request makes its job
-(``.job()``), the pool queues it and hands it to a worker, and the worker calls
-``job.run(engine)``: the pool and the worker dispatch on the job's type (``kind``), never on
-the keys of a dict. A job is pickled to the worker (``transport``), so this module stays light:
-numpy arrays, ``rice_engine.types`` and the standard library only (no FastAPI, gRPC or torch).
+The typed jobs, one dataclass per operation: a front end decodes a request into a typed request
+(``pipeline.operations``), the request makes its job (``.job()``), the pool queues it and hands it to
+a worker, and the worker calls ``job.run(engine)``: the pool and the worker dispatch on the job's type
+(``kind``), never on the keys of a dict.
+
+The pipe framing (:func:`send_msg` / :func:`recv_msg`), used by both ends for jobs, results and
+control messages: pickle protocol 5 with out-of-band buffers, so a message's numpy arrays are not
+copied into the pickle stream but sent as separate raw frames and received straight into fresh
+writable buffers; crossing the process boundary costs one memcpy per array and no per-pixel Python
+work. Only objects this code base built travel this way (never client bytes as pickles).
+
+The worker imports this module, so it stays light: numpy arrays, ``rice_engine.types`` and the
+standard library only (no FastAPI, gRPC, pydantic or torch).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import pickle
+import struct
 import time
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from typing import Any, Callable, ClassVar, Optional, Union
 
 import numpy as np
@@ -105,3 +116,38 @@ def as_job(job: Union[Job, dict[str, Any]]) -> Job:
     cls = JOB_TYPES[d.pop("kind", "refine")]
     names = {f.name for f in dataclasses.fields(cls)}
     return cls(**{k: v for k, v in d.items() if k in names})
+
+
+# --------------------------------------------------------------------------- the pipe framing
+_HEAD = struct.Struct("<I")  # number of out-of-band buffers
+_SIZE = struct.Struct("<Q")
+
+
+def send_msg(conn: Connection, obj: Any) -> None:
+    """Send ``obj``; array data travels as separate frames (no copy into the pickle)."""
+    buffers: list[pickle.PickleBuffer] = []
+    body = pickle.dumps(obj, protocol=5, buffer_callback=buffers.append)
+    raws = [b.raw() for b in buffers]
+    sizes = b"".join(_SIZE.pack(r.nbytes) for r in raws)
+    conn.send_bytes(_HEAD.pack(len(raws)) + sizes + body)
+    for r in raws:
+        conn.send_bytes(r)
+
+
+def recv_msg(conn: Connection) -> Any:
+    """Receive one message sent by :func:`send_msg`; arrays come back writable."""
+    head = conn.recv_bytes()
+    (n,) = _HEAD.unpack_from(head, 0)
+    sizes = [_SIZE.unpack_from(head, _HEAD.size + i * _SIZE.size)[0] for i in range(n)]
+    buffers = []
+    for size in sizes:
+        buf = bytearray(size)
+        if size:
+            got = conn.recv_bytes_into(buf)
+            if got != size:
+                raise EOFError(f"short buffer frame: {got} of {size} bytes")
+        else:
+            conn.recv_bytes()
+        buffers.append(buf)
+    body = memoryview(head)[_HEAD.size + n * _SIZE.size:]
+    return pickle.loads(body, buffers=buffers)

@@ -1,7 +1,7 @@
 """The worker process: loads the engine once, then refines one job at a time.
 
 Threads inside a worker:
-- main: load the engine, then take typed jobs (``service.runtime.jobs``) and run each: ``job.run(engine)``
+- main: load the engine, then take typed jobs (:mod:`service.runtime.jobs`) and run each: ``job.run(engine)``
   is ``engine.refine`` for a :class:`RefineJob`, ``engine.assess`` for a :class:`ScoreJob`;
 - reader: receive messages from the API process (jobs, cancels, stop); an
   end-of-file (the API process is gone) ends the worker;
@@ -23,6 +23,9 @@ released first and only then is the accelerator's cache emptied (``engine.releas
 A *fatal* error is a sticky CUDA error (illegal memory access, device-side assert, ...): the
 CUDA context is unusable from then on, so the worker answers the request and exits, and the
 pool replaces it instead of keeping a worker that fails every later request.
+A CPU worker with more than one torch thread watches its own requests (:class:`ThreadGovernor`)
+and drops to one thread while another process keeps its cores busy.
+
 This module must stay light: no FastAPI or gRPC imports (nor torch: the engine brings it).
 """
 
@@ -40,11 +43,9 @@ import threading
 import time
 import traceback
 from multiprocessing.connection import Connection
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
-from .jobs import Job
-from .thread_governor import ThreadGovernor
-from .transport import recv_msg, send_msg
+from .jobs import Job, recv_msg, send_msg
 
 log = logging.getLogger("rice.worker")
 
@@ -172,6 +173,67 @@ def tidy_heap() -> None:
     gc.collect()
     if _LIBC is not None:
         _LIBC.malloc_trim(0)
+
+
+class ThreadGovernor:
+    """Fewer torch threads while other processes compete for a CPU worker's cores.
+
+    torch's CPU kernels run on an OpenMP team whose threads spin at every barrier. When the team has a
+    thread for every core and another CPU-heavy process runs beside it, a descheduled team member stalls
+    the others: measured on the project's 2-core AMD EPYC (docs/performance.md), the reference frame's
+    refinement took 0.28 s p50 alone with 2 threads, and 0.56 s p50 / 1.6 s max (single backbone calls of
+    1.2–1.4 s instead of 0.1 s) with one busy process beside it; with 1 thread beside that process it took
+    0.35 s p50 / 0.38 s max. A 10× slower network call is more than any deadline estimate can absorb.
+
+    So the worker watches its own requests: a request that used much less CPU than its threads could
+    have (``cpu_s / (wall_s × threads)`` under ``low``: 0.91–0.93 alone, 0.53–0.70 beside one busy process,
+    same machine) ran on shared cores, and the next ones run with one
+    thread; after ``probe_after_s`` the full team is tried again (one request: if the cores are still
+    shared, back to one thread). Own processes only: it reads the worker's CPU time, never the machine's
+    load, so it behaves the same in a container.
+
+    ``set_threads(n)`` applies a thread count (``torch.set_num_threads``); ``observe`` each request.
+    """
+
+    def __init__(self, max_threads: int, set_threads: Callable[[int], None], *, low: float = 0.8,
+                 probe_after_s: float = 30.0, min_wall_s: float = 0.05,
+                 clock: Callable[[], float] = time.monotonic):
+        if max_threads < 1:
+            raise ValueError(f"max_threads must be at least 1, got {max_threads}")
+        self.max_threads = max_threads
+        self.threads = max_threads
+        self.low = low
+        self.probe_after_s = probe_after_s
+        self.min_wall_s = min_wall_s
+        self._set = set_threads
+        self._clock = clock
+        self._reduced_at: Optional[float] = None
+        self.reductions = 0  # how often it went down to one thread
+
+    @property
+    def active(self) -> bool:
+        return self.max_threads > 1
+
+    def observe(self, wall_s: float, cpu_s: float) -> Optional[int]:
+        """One request took ``wall_s`` and the process used ``cpu_s`` of CPU meanwhile; returns the new
+        thread count when it changes (None otherwise)."""
+        if not self.active or wall_s < self.min_wall_s:
+            return None
+        now = self._clock()
+        if self.threads > 1:
+            if cpu_s / (wall_s * self.threads) < self.low:
+                self._reduced_at = now
+                self.reductions += 1
+                return self._apply(1)
+            return None
+        if self._reduced_at is not None and now - self._reduced_at >= self.probe_after_s:
+            return self._apply(self.max_threads)  # probe: the next request shows whether the cores are free
+        return None
+
+    def _apply(self, n: int) -> int:
+        self.threads = n
+        self._set(n)
+        return n
 
 
 class _Channel:

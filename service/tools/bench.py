@@ -31,9 +31,9 @@ import numpy as np
 from rice_engine.commands.bench import bench_scene
 from rice_engine.data.perturb import simulate_initial
 
-from ..codecs import SERVER_STAGES
+from ..pipeline.operations import SERVER_STAGES
 
-# a request's stages in the order it passes them: the client's, the server's (codecs.SERVER_STAGES,
+# a request's stages in the order it passes them: the client's, the server's (operations.SERVER_STAGES,
 # which add up to the server's ``total``), the client's again; together they make the round trip
 CLIENT_BEFORE, CLIENT_AFTER = ("client_encode",), ("wire", "client_decode")
 STAGES = CLIENT_BEFORE + SERVER_STAGES + CLIENT_AFTER

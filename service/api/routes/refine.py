@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
-from ...codecs import REFINE
+from ...pipeline.operations import REFINE
 from ..deps import PROTOBUF, CoreDep, SettingsDep, handle
-from ..problems import ERR
+from ..problems import operation_errors
 from ..schemas import REFINE_OPENAPI, RefineResponseJSON
 
 router = APIRouter(tags=["refine"])
@@ -17,15 +17,9 @@ router = APIRouter(tags=["refine"])
              responses={200: {"model": RefineResponseJSON, "description": "the refined segmentation",
                               "content": {PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
                                           "image/png": {"schema": {"type": "string", "format": "binary"}}}},
-                        400: {**ERR, "description": "bad input; `field` names it"},
-                        401: {**ERR, "description": "missing or wrong API key"},
-                        406: {**ERR, "description": "cannot produce the Accept type"},
-                        413: {**ERR, "description": "payload or image over the server limits"},
-                        415: {**ERR, "description": "not multipart/form-data or application/x-protobuf"},
-                        422: {**ERR, "description": "valid but refused (e.g. more objects than allowed)"},
-                        429: {**ERR, "description": "queue full; retry after Retry-After seconds"},
-                        503: {**ERR, "description": "no healthy worker, or shutting down; retry (elsewhere)"},
-                        504: {**ERR, "description": "the deadline passed before any result existed"}})
+                        **operation_errors({406: "cannot produce the Accept type",
+                                           422: "valid but refused (e.g. more objects than allowed)",
+                                           504: "the deadline passed before any result existed"})})
 async def refine(request: Request, settings: SettingsDep, core: CoreDep):
     """Multipart: parts `rgb`, `depth` (or `xyz`), `initial` (optional: without it the server's classical
     segmenter makes the initial segmentation, see `notes` and `timings.initial_segmentation`), optional

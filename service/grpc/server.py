@@ -22,14 +22,14 @@ from grpc_reflection.v1alpha import reflection
 from rice_client.proto import refiner_pb2 as pb
 from rice_client.proto import refiner_pb2_grpc as pb_grpc
 
-from .codecs import REFINE, SCORE, Operation, new_request_id
-from .config import Settings
-from .core import ApiKeyCheck, RefineCore
-from .errors import InvalidRequest, ServiceError
-from .logs import request_id_var
-from .metrics import ServiceMetrics
-from .runtime.pool import WorkerPool
-from .proto_codec import RESPONSE, error_message, parse_request_bytes, request_parts, response_message
+from ..config import Settings
+from ..errors import InvalidRequest, ServiceError
+from ..logs import request_id_var
+from ..metrics import ServiceMetrics
+from ..pipeline.core import ApiKeyCheck, RefineCore
+from ..pipeline.operations import REFINE, SCORE, Operation, new_request_id
+from ..pipeline.proto import RESPONSE, error_message, parse_request_bytes, request_parts, response_message
+from ..runtime.pool import WorkerPool
 
 log = logging.getLogger("rice.grpc")
 
@@ -61,7 +61,7 @@ class Undecodable:
 
 
 def _parser(op: Operation) -> Callable[[bytes], Any]:
-    """The deserializer of ``op``'s method: ``proto_codec.parse_request_bytes`` (the one parser of a
+    """The deserializer of ``op``'s method: ``pipeline.proto.parse_request_bytes`` (the one parser of a
     request body, REST's too), never raising (see :class:`Undecodable`)."""
     def parse(data: bytes):
         try:
@@ -103,10 +103,7 @@ class RefinerServicer(pb_grpc.RefinerServicer):
         result, timings = await self.core.run(req, context.time_remaining(), started=t0)
         # the message itself is parsed before t0 (by the deserializer): its time is in the client's ``wire``
         timings["read"], timings["decode"] = t_read - t0, t_dec - t_read
-        t_enc = time.perf_counter()
-        msg = await asyncio.to_thread(response_message, result, req, timings, t0)
-        self.core.reply_sent(req, timings, time.perf_counter() - t_enc)
-        return msg
+        return await self.core.reply(req, timings, lambda: response_message(result, req, timings, t0))
 
     def _check(self, request) -> str:
         """Refuse an undecodable or oversized message; the request id (set as the log context's)."""
@@ -122,8 +119,7 @@ class RefinerServicer(pb_grpc.RefinerServicer):
 
     def _observe(self, route: str, status: str, t0: float, rid: Optional[str]) -> None:
         dt = time.perf_counter() - t0
-        self.metrics.requests.labels("grpc", route, status).inc()
-        self.metrics.latency.labels("grpc", route).observe(dt)
+        self.metrics.observe_request("grpc", route, status, dt)
         log.info("grpc request", extra={"method": route, "status": status, "latency_ms": round(dt * 1000, 2),
                                         "request_id": rid})
 
@@ -135,46 +131,39 @@ class RefinerServicer(pb_grpc.RefinerServicer):
         return await self._unary(SCORE_METHOD, request, context)
 
     async def _unary(self, route: str, request, context: grpc.aio.ServicerContext):
-        t0 = time.perf_counter()
-        token = request_id_var.set(request.request_id or None)
-        err: Optional[ServiceError] = None
-        status = "CANCELLED"
-        try:
-            resp = await self._handle(request, context, t0)
-            status = "OK"
+        resp, err = await self._answer(route, request, context)
+        if err is None:
             return resp
-        except ServiceError as e:
-            err, status = e, e.grpc_code.name
-        except asyncio.CancelledError:
-            raise
-        except Exception:  # noqa: BLE001
-            log.exception("unhandled error")
-            err, status = ServiceError("internal error; see the server log for the request id"), "INTERNAL"
-        finally:
-            self._observe(route, status, t0, request_id_var.get())
-            request_id_var.reset(token)
         context.set_trailing_metadata(_trailers(err))
         await context.abort(err.grpc_code, err.message)
 
-    async def _one(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext) -> pb.RefineResponse:
+    async def _answer(self, route: str, request,
+                      context: grpc.aio.ServicerContext) -> tuple[Any, Optional[ServiceError]]:
+        """(the response, None) or (None, the error) for one message of any method, with one log line and
+        the metrics either way: a unary call aborts with the error, a stream sends it as that frame's answer."""
         t0 = time.perf_counter()
+        token = request_id_var.set(request.request_id or None)
         status = "CANCELLED"
-        rid = request.request_id or None
         try:
             resp = await self._handle(request, context, t0)
             status = "OK"
-            return resp
+            return resp, None
         except ServiceError as e:
             status = e.grpc_code.name
-            return error_message(e, rid)
+            return None, e
         except asyncio.CancelledError:
             raise
         except Exception:  # noqa: BLE001
             log.exception("unhandled error")
             status = "INTERNAL"
-            return error_message(ServiceError("internal error; see the server log for the request id"), rid)
+            return None, ServiceError("internal error; see the server log for the request id")
         finally:
-            self._observe(REFINE_STREAM, status, t0, request_id_var.get() or rid)
+            self._observe(route, status, t0, request_id_var.get())
+            request_id_var.reset(token)
+
+    async def _one(self, request: pb.RefineRequest, context: grpc.aio.ServicerContext) -> pb.RefineResponse:
+        resp, err = await self._answer(REFINE_STREAM, request, context)
+        return resp if err is None else error_message(err, request.request_id or None)
 
     async def RefineStream(self, request_iterator: AsyncIterator[pb.RefineRequest],
                            context: grpc.aio.ServicerContext) -> AsyncIterator[pb.RefineResponse]:

@@ -1,4 +1,7 @@
-"""Request decoding and validation (shared by REST and gRPC) and response encoding.
+"""The operations (refine, score) as both front ends see them: each one's options (the request schema,
+derived from ``RefineParams``), its typed request, the one decoder and validator of every request, and
+the typed result's images and JSON reply. The ``Operation`` rows ``REFINE`` and ``SCORE`` hold what sets
+one apart, as data. (The protobuf side of the same requests and results is ``proto``.)
 
 Everything here runs before a request is queued, so a client error never
 reaches a worker: sizes are checked from headers before decoding (a tiny PNG
@@ -28,9 +31,9 @@ from rice_engine import image_io as rio
 from rice_engine.types import (ALL_OPS, Frame, InputError, Intrinsics, ParamSpec, RefineParams, RefineResult,
                                ScoreResult, param_spec, param_specs, validate_labels)
 
-from .config import Settings
-from .errors import InvalidRequest
-from .runtime.jobs import RefineJob, ScoreJob
+from ..config import Settings
+from ..errors import InvalidRequest
+from ..runtime.jobs import RefineJob, ScoreJob
 
 OUTPUT_NAMES = ("labels", "uncertainty", "contour_mean")
 DEFAULT_OUTPUTS = ("labels", "uncertainty")

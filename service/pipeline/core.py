@@ -1,7 +1,7 @@
 """The request pipeline both front ends share once a request is parsed: decode off the loop,
-the deadline, the pool. One path for every operation: a typed request (``codecs.DecodedRequest`` /
-``DecodedScoreRequest``) makes its typed job (``jobs.RefineJob`` / ``ScoreJob``), the pool runs it
-and the typed result (``RefineResult`` / ``ScoreResult``) comes back."""
+the deadline, the pool; and the one API-key check. One path for every operation: a typed request
+(``operations.DecodedRequest`` / ``DecodedScoreRequest``) makes its typed job (``jobs.RefineJob`` /
+``ScoreJob``), the pool runs it and the typed result (``RefineResult`` / ``ScoreResult``) comes back."""
 
 from __future__ import annotations
 
@@ -9,14 +9,16 @@ import asyncio
 import hmac
 import math
 import time
-from typing import Any, Callable, Optional, Union
+from typing import Any, Callable, Optional, TypeVar, Union
 
 from rice_engine.types import RefineResult, ScoreResult
 
-from .codecs import Blob, Decoded, DecodedRequest, decode_request, operation_of
-from .config import Settings
-from .metrics import ServiceMetrics
-from .runtime.pool import PoolResult, WorkerPool, deadline_from
+from ..config import Settings
+from ..metrics import ServiceMetrics
+from ..runtime.pool import PoolResult, WorkerPool, deadline_from
+from .operations import Blob, Decoded, DecodedRequest, decode_request, operation_of
+
+T = TypeVar("T")
 
 
 class ApiKeyCheck:
@@ -81,13 +83,16 @@ class RefineCore:
                                   left_s=max(0.0, left_s))
         return out.result, _timings(out, t0)
 
-    def reply_sent(self, req: Decoded, timings: dict[str, float], encode_s: float) -> None:
-        """A front end built (and handed over) the reply in ``encode_s`` (images, message, serialisation):
-        for a refine (the one job whose engine is told the time left), teach the pool's reply budget what
-        the tail after the engine cost (the way back from the worker + all of that)."""
+    async def reply(self, req: Decoded, timings: dict[str, float], encode: Callable[[], T]) -> T:
+        """``encode()``, the front end's reply in its wire format (images, message, serialisation), run in a
+        thread; then, for a refine (the one job whose engine is told the time left), teach the pool's reply
+        budget what the tail after the engine cost (the way back from the worker + the encoding)."""
+        t = time.perf_counter()
+        out = await asyncio.to_thread(encode)
         if isinstance(req, DecodedRequest):
             self.pool.reply_budget.observe(req.frame.height * req.frame.width,
-                                           timings.get("transfer_back", 0.0) + encode_s)
+                                           timings.get("transfer_back", 0.0) + time.perf_counter() - t)
+        return out
 
 
 def _timings(out: PoolResult, t0: float) -> dict[str, float]:

@@ -1,4 +1,8 @@
-"""``rice.v1`` protobuf messages ↔ the shared request/response representation."""
+"""``rice.v1`` protobuf messages ↔ the typed request / result (the protobuf wire format).
+
+Both front ends use it: gRPC for every call (:func:`parse_request_bytes` is its deserializer), REST
+for a protobuf body and a protobuf reply. It sits in the pipeline, beside ``operations``, so that
+neither front end imports the other."""
 
 from __future__ import annotations
 
@@ -9,9 +13,9 @@ from rice_client.proto import refiner_pb2 as pb
 
 from rice_engine.types import RefineResult, ScoreResult, param_specs
 
-from .codecs import (REFINE, SCORE, Blob, Decoded, Encoded, Operation, encode_arrays, operation_of, parse_options,
-                     plain, timings)
-from .errors import InvalidRequest, ServiceError
+from ..errors import InvalidRequest, ServiceError
+from .operations import (REFINE, SCORE, Blob, Decoded, Encoded, Operation, encode_arrays, operation_of,
+                         parse_options, plain, timings)
 
 _ENC = {pb.Image.PNG: "png", pb.Image.JPEG: "jpeg", pb.Image.RAW: "raw", pb.Image.ENCODING_UNSPECIFIED: None}
 _DT = {pb.Image.UINT8: "uint8", pb.Image.UINT16: "uint16", pb.Image.FLOAT32: "float32"}
@@ -127,7 +131,7 @@ _FIELDS = {REFINE.name: _refine_fields, SCORE.name: _score_fields}
 def response_message(result: Union[RefineResult, ScoreResult], req: Decoded, extra_timings: dict[str, float],
                      started: Optional[float] = None) -> Any:
     """The operation's response message (RefineResponse or ScoreResponse), built from the typed result.
-    CPU-bound (PNG encoding): run in a thread. ``started``: see :func:`codecs.encode_arrays`."""
+    CPU-bound (PNG encoding): run in a thread. ``started``: see :func:`operations.encode_arrays`."""
     arrays = encode_arrays(result, req, extra_timings, started)
     op = operation_of(req)
     msg = RESPONSE[op.name](request_id=req.request_id, score=float(result.score),
