@@ -302,6 +302,17 @@ class FrameEncoder:
     def add_time(self, name: str, seconds: float) -> None:
         self.timers[name] = self.timers.get(name, 0.0) + seconds
 
+    @property
+    def evidence(self):
+        """The frame's geometric boundary evidence (``boundary_evidence.BoundaryEvidence``), made on
+        first use: only SGS-Net weights with ``cfg.sgs_geo`` ask for it."""
+        ev = self.__dict__.get("_evidence")
+        if ev is None:
+            from .boundary_evidence import BoundaryEvidence
+
+            ev = self.__dict__["_evidence"] = BoundaryEvidence(self.xyz, self.valid)
+        return ev
+
     def new_scope(self) -> Optional[dict]:
         """A scratch store for one graph in uncached mode (None in cached mode)."""
         return None if self.cache_enabled else {}

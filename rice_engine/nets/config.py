@@ -34,6 +34,8 @@ class NetConfig:
     # streams fed zeros (an ablation: "rgb", "xyz", "mask"); kept in the checkpoint so that inference
     # runs the networks the way they were trained
     streams_off: tuple[str, ...] = ()
+    # SGS-Net also weighs geometric boundary evidence (rice_engine.boundary_evidence) of every node and edge
+    sgs_geo: bool = False
 
     def __post_init__(self) -> None:
         bad = [s for s in self.streams_off if s not in STREAMS]

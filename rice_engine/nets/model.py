@@ -93,11 +93,28 @@ def update_checkpoint_meta(path: Path | str, **changes: Any) -> dict[str, Any]:
     return ck["meta"]
 
 
-def load_checkpoint(path: Path | str, map_location: str = "cpu") -> tuple[RiceNets, dict[str, Any]]:
+# modules a checkpoint may lack when a config switch adds them (they start at zero: see SGSNet.geo_v)
+ADDABLE_PREFIXES = {"sgs_geo": ("sgs.geo_v.", "sgs.geo_e.")}
+
+
+def load_checkpoint(path: Path | str, map_location: str = "cpu",
+                    add: Optional[dict[str, Any]] = None) -> tuple[RiceNets, dict[str, Any]]:
+    """The networks and meta of a checkpoint. ``add``: config switches of ``ADDABLE_PREFIXES`` to turn
+    on (e.g. ``{"sgs_geo": True}`` to train SGS-Net's boundary-evidence heads from shipped weights); the
+    modules they add start as built, every other tensor must be in the checkpoint."""
     ck = torch.load(Path(path), map_location=map_location, weights_only=True)
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
-    nets = RiceNets(NetConfig.from_dict(ck["config"]))
+    add = dict(add or {})
+    unknown = sorted(set(add) - set(ADDABLE_PREFIXES))
+    if unknown:
+        raise ValueError(f"cannot add {unknown} to a checkpoint; addable: {sorted(ADDABLE_PREFIXES)}")
+    nets = RiceNets(NetConfig.from_dict({**ck["config"], **add}))
     state = {k: (v.float() if v.is_floating_point() else v) for k, v in ck["state"].items()}
-    nets.load_state_dict(state, strict=True)
+    missing, unexpected = nets.load_state_dict(state, strict=False)
+    allowed = tuple(p for k, on in add.items() if on and not ck["config"].get(k) for p in ADDABLE_PREFIXES[k])
+    bad = [k for k in missing if not k.startswith(allowed)] if allowed else list(missing)
+    if bad or unexpected:
+        raise ValueError(f"{path}: checkpoint does not match its networks: missing {bad[:5]}, "
+                         f"unexpected {list(unexpected)[:5]}")
     return nets, ck.get("meta", {})

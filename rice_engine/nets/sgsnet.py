@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from typing import Optional
 
+import numpy as np
 import torch
 import torch.nn as nn
 
@@ -71,6 +72,27 @@ class ResidualGraphLayer(nn.Module):
         return v, e
 
 
+def geo_rows(evidence, graphs) -> tuple[np.ndarray, np.ndarray]:
+    """The boundary evidence of ``graphs`` (SegGraphs) in SGS-Net's row order: per graph the background
+    node (zeros and the flag), then its masks; per edge (i, j) two rows (both directions).
+    ``evidence``: a ``boundary_evidence.BoundaryEvidence`` of the frame."""
+    from ..boundary_evidence import EDGE_DIM, NODE_DIM
+
+    v_rows: list[np.ndarray] = []
+    e_rows: list[np.ndarray] = []
+    bg = np.zeros(NODE_DIM + 1, np.float32)
+    bg[-1] = 1.0
+    for g in graphs:
+        v_rows.append(bg)
+        v_rows.extend(np.append(evidence.node(m), np.float32(0)) for m in g.masks)
+        for i, j in g.edges:
+            f = evidence.pair(g.masks[i], g.masks[j])
+            e_rows += [f, f]
+    v = np.stack(v_rows).astype(np.float32)
+    e = np.stack(e_rows).astype(np.float32) if e_rows else np.zeros((0, EDGE_DIM), np.float32)
+    return v, e
+
+
 class SGSNet(nn.Module):
     def __init__(self, cfg: NetConfig, pooled_dims: list[int]):
         super().__init__()
@@ -81,15 +103,32 @@ class SGSNet(nn.Module):
         self.fuse = mlp([self.heads.out_dim, 2 * d, d])
         self.layers = nn.ModuleList([ResidualGraphLayer(d, cfg.sgs_groups) for _ in range(cfg.sgs_layers)])
         self.out = gn_mlp([2 * d, 2 * d, d, 1], cfg.sgs_groups)
+        self.geo = cfg.sgs_geo
+        if self.geo:  # boundary evidence → an addition to the initial node / edge features
+            from ..boundary_evidence import EDGE_DIM, NODE_DIM
+
+            self.geo_v = mlp([NODE_DIM + 1, 64, d], last_relu=False)  # + 1: the background node's flag
+            self.geo_e = mlp([EDGE_DIM, 64, d], last_relu=False)
+            for head in (self.geo_v, self.geo_e):  # zero at the start: the networks score as without it
+                nn.init.zeros_(head[-1].weight)
+                nn.init.zeros_(head[-1].bias)
 
     def embed(self, pooled_feats: list[torch.Tensor]) -> torch.Tensor:
         """Stream features of masks (nodes or union masks) → [B, d] SGS features (cacheable)."""
         return self.fuse(self.heads(pooled_feats))
 
     def forward(self, v: torch.Tensor, e: torch.Tensor, edge_index: torch.Tensor,
-                node_graph: torch.Tensor, num_graphs: int) -> torch.Tensor:
+                node_graph: torch.Tensor, num_graphs: int, v_geo: Optional[torch.Tensor] = None,
+                e_geo: Optional[torch.Tensor] = None) -> torch.Tensor:
         """v [Nn, d], e [Ne, d] (one row per directed edge), edge_index [2, Ne] into v,
-        node_graph [Nn] → logits [num_graphs]."""
+        node_graph [Nn] → logits [num_graphs]. With ``cfg.sgs_geo``: v_geo [Nn, NODE_DIM + 1] and
+        e_geo [Ne, EDGE_DIM], the boundary evidence of each node and edge (``geo_rows``)."""
+        if self.geo:
+            if v_geo is None or e_geo is None:
+                raise ValueError("these SGS-Net weights weigh boundary evidence: pass v_geo and e_geo")
+            v = v + self.geo_v(v_geo)
+            if e.shape[0]:
+                e = e + self.geo_e(e_geo)
         for layer in self.layers:
             v, e = layer(v, e, edge_index)
         vm = segment_mean(v, node_graph, num_graphs)

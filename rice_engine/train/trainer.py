@@ -32,6 +32,7 @@ from ..graph import Mask, SegGraph
 from ..nets.config import NetConfig
 from ..nets.model import RiceNets, load_checkpoint, save_checkpoint
 from ..nets.node_encoder import pooled
+from ..nets.sgsnet import geo_rows
 from ..refiner import resolve_device
 from .examples import (SPLIT_PROFILES, candidate_tree, crop_labels, majority_label, masks_of, random_blob,
                        split_target)
@@ -63,6 +64,7 @@ class TrainConfig:
     streams_off: Optional[tuple[str, ...]] = None  # None: as the initial weights; else these streams get zeros
     classical_root_share: float = 0.0  # stage-2 roots from the bundled classical segmenter (rice_engine.initial)
     init: Optional[str] = None  # start from these weights (e.g. to retrain only stage 2)
+    sgs_geo: bool = False  # with init: give SGS-Net the boundary-evidence heads (zero at the start) to train
     # SplitNet pixel loss: "balanced" (paper: BCE weighted by inverse class frequency) or "plain"
     # (mean BCE, as the reference code); see docs/method.md for the measured comparison.
     split_loss: str = "balanced"
@@ -242,9 +244,9 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)
         if cfg.init:
-            self.nets, _ = load_checkpoint(cfg.init)
+            self.nets, _ = load_checkpoint(cfg.init, add={"sgs_geo": True} if cfg.sgs_geo else None)
         else:
-            self.nets = RiceNets(NetConfig.from_dict(cfg.net))
+            self.nets = RiceNets(NetConfig.from_dict({**cfg.net, **({"sgs_geo": True} if cfg.sgs_geo else {})}))
         if cfg.streams_off is not None:  # an ablation (or undoing one): set on the loaded networks too
             ncfg = dataclasses.replace(self.nets.cfg, streams_off=tuple(cfg.streams_off))
             self.nets.cfg = self.nets.streams.cfg = ncfg
@@ -448,7 +450,11 @@ class Trainer:
         v = emb[torch.tensor(vi, device=dev)]
         e = emb[torch.tensor(ei_rows, device=dev, dtype=torch.int64)] if ei_rows else emb.new_zeros((0, emb.shape[1]))
         ei = torch.tensor([src, dst], dtype=torch.int64, device=dev).reshape(2, -1)
-        logits = n.sgs(v, e, ei, torch.tensor(ng, device=dev), len(graphs))
+        geo = {}
+        if self.ncfg.sgs_geo:
+            vg, eg = geo_rows(enc.evidence, graphs)
+            geo = dict(v_geo=torch.from_numpy(vg).to(dev), e_geo=torch.from_numpy(eg).to(dev))
+        logits = n.sgs(v, e, ei, torch.tensor(ng, device=dev), len(graphs), **geo)
         tgt = torch.from_numpy(targets).to(dev)
         loss = F.binary_cross_entropy_with_logits(logits, tgt)
         if cfg.rank_weight > 0 and len(graphs) > 1:

@@ -1,0 +1,190 @@
+"""Geometric evidence of object boundaries, as inputs SGS-Net weighs (issue #25, item 2).
+
+Colour statistics change from one scene to the next; the shape of the surfaces does not. Two
+touching objects meet at a depth step or a concave crease, while a printed edge inside one object
+lies on one smooth surface. This module turns the point cloud into that evidence once per frame
+and summarises it per mask (a node) and per touching pair (an edge):
+
+- ``boundary_map``: per pixel in [0, 1], the larger of a depth step (how far depth jumps
+  between neighbouring pixels beyond the slope beside them, relative to the depth: a slanted plane
+  and a fold have none) and a
+  concave normal crease (the angle between the normals 3 px before and after
+  a pixel, along rows and columns, where the surface folds inwards as it does where one object
+  meets another or the table; a box's own convex edges do not count);
+- ``node_features``: how much of that evidence runs *inside* a mask (a merge of two objects holds
+  their boundary), how well its outline follows it, and how much of the mask has depth;
+- ``pair_features``: how much evidence lies along the boundary two masks share, and the depth gap
+  between the two sides there (a cut along a print has neither).
+
+The numbers are fixed transforms, not fitted to any real frame; SGS-Net learns their weight on
+synthetic scenes. ``cut_discontinuity`` (geometry) stays the hard on/off check of a split's cut.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from .graph import Mask
+
+NODE_DIM = 4
+EDGE_DIM = 4
+
+STEP_FREE = 0.01  # a relative jump below this is sensor noise (1 cm at 1 m)
+STEP_FULL = 0.04  # … and from STEP_FREE + this on, a full step
+CREASE_FREE_DEG = 12.0  # normals within this angle: one smooth surface
+CREASE_FULL_DEG = 45.0  # a concave fold of this much is a full crease
+CREASE_OFFSET = 3  # px before / after a pixel whose normals are compared
+SMOOTH_PX = 5  # box filter of the points before the normals
+BAND_PX = 3  # width of an outline / shared-boundary band
+GAP_FULL = 0.03  # relative depth gap across a shared boundary that counts as a full step
+
+
+def _ramp(x: np.ndarray, free: float, full: float) -> np.ndarray:
+    return np.clip((x - np.float32(free)) / np.float32(full - free), 0.0, 1.0).astype(np.float32)
+
+
+def boundary_map(xyz: np.ndarray, valid: Optional[np.ndarray] = None) -> np.ndarray:
+    """float32 H×W in [0, 1]: depth steps and concave creases of the organised point cloud ``xyz``
+    (H×W×3, metres; invalid points: non-finite or z ≤ 0, or where ``valid`` is False). 0 where there
+    is no depth."""
+    xyz = np.asarray(xyz, dtype=np.float32)
+    z = xyz[..., 2]
+    if valid is None:
+        valid = np.isfinite(xyz).all(axis=2) & (z > 0)
+    h, w = valid.shape
+    # depth step: how far the depth jumps between two neighbours beyond the slope on either side of them
+    # (a plane, slanted or not, and a fold give none), relative to the depth; both pixels of the jump get it
+    step = np.zeros((h, w), np.float32)
+    zv = np.where(valid, z, np.float32(0)).astype(np.float32)
+    for axis in (0, 1):
+        n_ax = (h, w)[axis]
+        if n_ax < 4:
+            continue
+        zz = zv if axis == 0 else zv.T
+        ok = valid if axis == 0 else valid.T
+        d = np.diff(zz, axis=0)  # d[i] = z[i+1] - z[i]
+        dok = ok[1:] & ok[:-1]
+        slope = np.zeros_like(d)
+        slope[1:-1] = np.maximum(np.abs(d[:-2]) * dok[:-2], np.abs(d[2:]) * dok[2:])
+        jump = np.abs(d) - slope
+        rel = jump / np.maximum(np.minimum(zz[1:], zz[:-1]), np.float32(1e-3))
+        sc = np.where(dok, _ramp(rel, STEP_FREE, STEP_FREE + STEP_FULL), np.float32(0))
+        sc[0] = sc[-1] = 0  # no slope known on one side at the image border
+        tgt = step if axis == 0 else step.T  # a view: writes land in step
+        np.maximum(tgt[1:], sc, out=tgt[1:])
+        np.maximum(tgt[:-1], sc, out=tgt[:-1])
+
+    # normals of the box-smoothed points (invalid points do not blur in), cross product of Sobel derivatives
+    wt = valid.astype(np.float32)
+    support = cv2.blur(wt, (SMOOTH_PX, SMOOTH_PX), borderType=cv2.BORDER_REPLICATE)
+    inv = 1.0 / np.maximum(support, np.float32(1e-6))
+    pts = [cv2.blur(np.where(valid, xyz[..., c], 0).astype(np.float32), (SMOOTH_PX, SMOOTH_PX),
+                    borderType=cv2.BORDER_REPLICATE) * inv for c in range(3)]
+    du = [cv2.Sobel(p, cv2.CV_32F, 1, 0, ksize=3) for p in pts]
+    dv = [cv2.Sobel(p, cv2.CV_32F, 0, 1, ksize=3) for p in pts]
+    n = [du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2], du[0] * dv[1] - du[1] * dv[0]]
+    norm = np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
+    ok = valid & (norm > 1e-12) & (support > 0.5)
+    sign = np.where(n[0] * pts[0] + n[1] * pts[1] + n[2] * pts[2] > 0, -1.0, 1.0).astype(np.float32)
+    n = [c * sign / np.maximum(norm, np.float32(1e-12)) for c in n]
+    crease = np.zeros((h, w), np.float32)
+    cos_free, cos_full = np.cos(np.deg2rad(CREASE_FREE_DEG)), np.cos(np.deg2rad(CREASE_FULL_DEG))
+    r = CREASE_OFFSET
+    for axis in (0, 1):
+        if (h, w)[axis] <= 2 * r:
+            continue
+        before = (slice(None, -2 * r), slice(None)) if axis == 0 else (slice(None), slice(None, -2 * r))
+        after = (slice(2 * r, None), slice(None)) if axis == 0 else (slice(None), slice(2 * r, None))
+        mid = (slice(r, h - r), slice(None)) if axis == 0 else (slice(None), slice(r, w - r))
+        cos = n[0][before] * n[0][after] + n[1][before] * n[1][after] + n[2][before] * n[2][after]
+        fold = sum((pts[c][after] - pts[c][before]) * (n[c][after] - n[c][before]) for c in range(3))
+        score = np.clip((np.float32(cos_free) - cos) / np.float32(cos_free - cos_full), 0.0, 1.0)
+        score = np.where(ok[before] & ok[after] & (fold < 0), score, np.float32(0))
+        crease[mid] = np.maximum(crease[mid], score)
+    return np.maximum(step, crease).astype(np.float32)
+
+
+def _window(hw: tuple[int, int], box: tuple[int, int, int, int], pad: int) -> tuple[slice, slice]:
+    y0, x0, y1, x1 = box
+    return slice(max(y0 - pad, 0), min(y1 + pad, hw[0])), slice(max(x0 - pad, 0), min(x1 + pad, hw[1]))
+
+
+def _paste(m: Mask, win: tuple[slice, slice]) -> np.ndarray:
+    out = np.zeros((win[0].stop - win[0].start, win[1].stop - win[1].start), np.uint8)
+    y0, x0, y1, x1 = m.box
+    out[y0 - win[0].start:y1 - win[0].start, x0 - win[1].start:x1 - win[1].start] = m.bits
+    return out
+
+
+def _kernel(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+class BoundaryEvidence:
+    """The evidence of one frame, with the per-mask and per-pair summaries cached by content key."""
+
+    def __init__(self, xyz: np.ndarray, valid: np.ndarray):
+        self.hw = valid.shape
+        self.valid = valid
+        self.z = np.where(valid, np.asarray(xyz, np.float32)[..., 2], np.float32(0))
+        self.map = boundary_map(xyz, valid)
+        self._nodes: dict[bytes, np.ndarray] = {}
+        self._pairs: dict[tuple[bytes, bytes], np.ndarray] = {}
+
+    def node(self, m: Mask) -> np.ndarray:
+        """float32 [NODE_DIM]: inside edge length (edge pixels of the eroded mask / √area, /4),
+        mean evidence inside, mean evidence on the outline band, share of the mask with depth."""
+        f = self._nodes.get(m.key)
+        if f is None:
+            f = self._nodes[m.key] = self._node(m)
+        return f
+
+    def pair(self, a: Mask, b: Mask) -> np.ndarray:
+        """float32 [EDGE_DIM]: mean evidence on the shared boundary band, its share above 0.5, the
+        depth gap across it (relative, /GAP_FULL, ≤ 3), the band's length / √(smaller area)."""
+        k = (a.key, b.key) if a.key < b.key else (b.key, a.key)
+        f = self._pairs.get(k)
+        if f is None:
+            f = self._pairs[k] = self._pair(a, b)
+        return f
+
+    def _node(self, m: Mask) -> np.ndarray:
+        win = _window(self.hw, m.box, BAND_PX + 1)
+        bits = _paste(m, win)
+        g, valid = self.map[win], self.valid[win]
+        inner = cv2.erode(bits, _kernel(BAND_PX)).astype(bool)
+        ring = (cv2.dilate(bits, _kernel(BAND_PX)) > 0) & ~inner
+        out = np.zeros(NODE_DIM, np.float32)
+        if inner.any():
+            gi = g[inner]
+            out[0] = min(np.count_nonzero(gi > 0.5) / np.sqrt(max(m.area, 1)) / 4.0, 2.0)
+            out[1] = float(gi.mean())
+        if ring.any():
+            out[2] = float(g[ring].mean())
+        out[3] = float(np.count_nonzero(valid & bits.astype(bool))) / max(m.area, 1)
+        return out
+
+    def _pair(self, a: Mask, b: Mask) -> np.ndarray:
+        box = (min(a.box[0], b.box[0]), min(a.box[1], b.box[1]), max(a.box[2], b.box[2]), max(a.box[3], b.box[3]))
+        win = _window(self.hw, box, BAND_PX + 1)
+        ba, bb = _paste(a, win), _paste(b, win)
+        k = _kernel(BAND_PX)
+        side_a = ba.astype(bool) & (cv2.dilate(bb, k) > 0)
+        side_b = bb.astype(bool) & (cv2.dilate(ba, k) > 0)
+        band = side_a | side_b
+        out = np.zeros(EDGE_DIM, np.float32)
+        if not band.any():
+            return out  # neighbours within the graph's edge distance that do not touch
+        g = self.map[win]
+        out[0] = float(g[band].mean())
+        out[1] = float(np.count_nonzero(g[band] > 0.5)) / band.sum()
+        z, valid = self.z[win], self.valid[win]
+        za, zb = z[side_a & valid], z[side_b & valid]
+        if za.size >= 5 and zb.size >= 5:
+            ma, mb = float(np.median(za)), float(np.median(zb))
+            out[2] = min(abs(ma - mb) / max(min(ma, mb), 1e-3) / GAP_FULL, 3.0)
+        out[3] = min(band.sum() / (2 * BAND_PX) / np.sqrt(max(min(a.area, b.area), 1)), 3.0)
+        return out
