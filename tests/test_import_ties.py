@@ -157,8 +157,6 @@ def test_the_server_imports_no_tool():
     assert users == set(), users
 
 
-# engine commands that still live beside what they drive (rice_engine/train/ is edited elsewhere); no new one
-STILL_OUTSIDE_COMMANDS = {"rice_engine.train.cli"}
 
 
 def engine_commands() -> list[str]:
@@ -179,7 +177,7 @@ def command_importers(graph: dict[str, set[str]], commands: Iterable[str]) -> di
 def test_every_engine_command_is_in_the_commands_package():
     listed = engine_commands()
     outside = {m for m in listed if not m.startswith("rice_engine.commands.")}
-    assert outside == STILL_OUTSIDE_COMMANDS, f"commands outside rice_engine/commands/: {sorted(outside)}"
+    assert outside == set(), f"commands outside rice_engine/commands/: {sorted(outside)}"
     assert all((REPO / Path(*m.split("."))).with_suffix(".py").is_file() for m in listed), listed
 
 

@@ -16,7 +16,7 @@ ENGINE_COMMANDS = [
     "rice_engine.commands.data",      # rice data synth | assets | preview
     "rice_engine.commands.refine",    # rice refine
     "rice_engine.commands.segment",   # rice segment
-    "rice_engine.train.cli",          # rice train (still beside the trainer)
+    "rice_engine.commands.train",     # rice train
     "rice_engine.commands.bench",     # rice bench
 ]
 

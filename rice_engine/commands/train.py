@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .trainer import TrainConfig, Trainer
+    from ..train.trainer import TrainConfig, Trainer
 
     cfg = TrainConfig(data=args.data, out=args.out, steps1=args.steps1, steps2=args.steps2, lr=args.lr,
                       seed=args.seed, device=args.device, threads=args.threads, init=args.init,
