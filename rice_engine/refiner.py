@@ -152,11 +152,15 @@ class Refiner:
     def load(cls, weights: Union[str, Path, None] = None, device: str = "auto",
              threads: Optional[int] = None) -> "Refiner":
         """The shipped checkpoint by default (random initialisation, with a warning, if none is
-        shipped); a checkpoint path otherwise. ``threads`` sets torch's intra-op thread count."""
+        shipped); a checkpoint path, or the name of a checkpoint shipped beside it (``"rice_v1_geo"``:
+        ``weights/rice_v1_geo.pt``), otherwise. ``threads`` sets torch's intra-op thread count."""
         if threads:
             torch.set_num_threads(int(threads))
         dev = resolve_device(device)
         path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
+        if weights is not None and not path.exists() and path.name == str(weights) and path.suffix in ("", ".pt"):
+            shipped = WEIGHTS_DIR / path.with_suffix(".pt").name
+            path = shipped if shipped.is_file() else path
         if path.is_file():
             nets, meta = load_checkpoint(path)
             digest = hashlib.sha256(path.read_bytes()).hexdigest()[:12]

@@ -173,3 +173,55 @@ def test_the_search_feeds_the_evidence_to_weights_that_weigh_it(tmp_path):
     assert seen["v_geo"][0, -1] == 1.0 and not seen["v_geo"][1:, -1].any()  # the background node's flag
     assert seen["e_geo"].shape[0] == 2 and seen["e_geo"][0, 2] > 1.0  # both directions of the one edge: a step
     assert "evidence" in enc.timers
+
+
+def test_the_shipped_evidence_weights_judge_by_the_surface_not_the_colour():
+    """``weights/rice_v1_geo.pt`` (opt-in): two boxes of two colours, side by side. With a 4 cm step between
+    them, the two-object graph must beat the merged one by far; with one surface (a box printed in two
+    colours), the same two-mask graph must lose most of its score. Weights that judge by colour alone score
+    both scenes alike (the 2026-12-24 control run: 0.52 / 0.51)."""
+    from pathlib import Path
+
+    import rice_engine
+    from rice_engine.encoding import FrameEncoder
+    from rice_engine.nets.model import load_checkpoint
+    from rice_engine.tree import score_graphs
+    from rice_engine.types import RefineParams
+
+    torch.set_num_threads(1)
+    nets, meta = load_checkpoint(Path(rice_engine.__file__).parent / "weights" / "rice_v1_geo.pt")
+    nets.eval()
+    assert nets.cfg.sgs_geo and "non-commercial" in meta["licence"]
+    left, right = rect(30, 30, 90, 80), rect(30, 80, 90, 130)
+    rgb = np.full((H, W, 3), 90, np.uint8)
+    rgb[left], rgb[right] = (200, 40, 40), (40, 40, 200)
+    two = np.zeros((H, W), np.int32)
+    two[left], two[right] = 1, 2
+    one = (two > 0).astype(np.int32)
+
+    class Ctx:
+        pass
+
+    scores = {}
+    for scene, gap in (("step", 0.04), ("print", 0.0)):
+        z = flat()
+        z[left | right] = 0.70
+        z[right] += gap
+        ctx = Ctx()
+        ctx.enc, ctx.params = FrameEncoder(nets, rgb, cloud(z), device=torch.device("cpu")), RefineParams()
+        graphs = [SegGraph.from_labels(lab, 250, 10) for lab in (two, one)]
+        scores[scene] = score_graphs(ctx, graphs, [None, None], expandable=False)
+    (two_step, one_step), (two_print, one_print) = scores["step"], scores["print"]
+    assert two_step > one_step + 0.3, scores  # two objects: not merged (measured 0.64 against 0.11)
+    assert two_step > two_print + 0.25, scores  # a cut along a print scores far lower (measured 0.20)
+
+
+def test_a_shipped_checkpoint_loads_by_name():
+    """``Refiner.load("rice_v1_geo")`` (and so ``rice serve --weights rice_v1_geo``) finds the checkpoint shipped
+    beside the default; a name that is neither a file nor shipped is an error, not the default weights."""
+    from rice_engine import Refiner
+
+    r = Refiner.load("rice_v1_geo", device="cpu")
+    assert r.nets.cfg.sgs_geo and r.version.startswith("rice_geo@")
+    with pytest.raises(FileNotFoundError, match="no_such_weights"):
+        Refiner.load("no_such_weights", device="cpu")
