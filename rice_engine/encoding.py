@@ -14,6 +14,7 @@ does not depend on the other samples of its chunk.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 from typing import Callable, Iterable, Optional, Sequence, Union
@@ -302,16 +303,13 @@ class FrameEncoder:
     def add_time(self, name: str, seconds: float) -> None:
         self.timers[name] = self.timers.get(name, 0.0) + seconds
 
-    @property
+    @functools.cached_property
     def evidence(self):
         """The frame's geometric boundary evidence (``boundary_evidence.BoundaryEvidence``), made on
         first use: only SGS-Net weights with ``cfg.sgs_geo`` ask for it."""
-        ev = self.__dict__.get("_evidence")
-        if ev is None:
-            from .boundary_evidence import BoundaryEvidence
+        from .boundary_evidence import BoundaryEvidence
 
-            ev = self.__dict__["_evidence"] = BoundaryEvidence(self.xyz, self.valid)
-        return ev
+        return BoundaryEvidence(self.xyz, self.valid)
 
     def new_scope(self) -> Optional[dict]:
         """A scratch store for one graph in uncached mode (None in cached mode)."""

@@ -25,7 +25,7 @@ import torch
 
 from .encoding import DeadlineReached
 from .graph import SegGraph
-from .nets.sgsnet import geo_rows
+from .nets.sgsnet import geo_inputs
 from .ops.graph_ops import OpContext, Proposals
 from .types import RefineParams, TreeStats
 
@@ -102,11 +102,10 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
             dst += [b, a]
     dev = enc.device
     d = enc.cfg.sgs_dim
-    geo_np = {}
+    geo = {}
     if enc.cfg.sgs_geo:  # the weights weigh boundary evidence too
         t = time.perf_counter()
-        vg, eg = geo_rows(enc.evidence, graphs)
-        geo_np = dict(v_geo=vg, e_geo=eg)
+        geo = geo_inputs(enc.evidence, graphs, dev)
         enc.add_time("evidence", time.perf_counter() - t)
     t = time.perf_counter()
     with torch.inference_mode():
@@ -114,7 +113,6 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
         e = torch.stack(e_rows).to(dev) if e_rows else torch.zeros((0, d), device=dev)
         ei = torch.tensor([src, dst], dtype=torch.int64, device=dev).reshape(2, -1)
         ng = torch.tensor(node_graph, dtype=torch.int64, device=dev)
-        geo = {k: torch.from_numpy(a).to(dev) for k, a in geo_np.items()}
         s = torch.sigmoid(enc.nets.sgs(v, e, ei, ng, len(graphs), **geo)).cpu().numpy()
     enc.add_time("sgsnet", time.perf_counter() - t)
     return [float(x) for x in s]

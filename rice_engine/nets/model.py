@@ -113,7 +113,7 @@ def load_checkpoint(path: Path | str, map_location: str = "cpu",
     state = {k: (v.float() if v.is_floating_point() else v) for k, v in ck["state"].items()}
     missing, unexpected = nets.load_state_dict(state, strict=False)
     allowed = tuple(p for k, on in add.items() if on and not ck["config"].get(k) for p in ADDABLE_PREFIXES[k])
-    bad = [k for k in missing if not k.startswith(allowed)] if allowed else list(missing)
+    bad = [k for k in missing if not k.startswith(allowed)]  # (nothing starts with an empty tuple)
     if bad or unexpected:
         raise ValueError(f"{path}: checkpoint does not match its networks: missing {bad[:5]}, "
                          f"unexpected {list(unexpected)[:5]}")

@@ -72,10 +72,11 @@ class ResidualGraphLayer(nn.Module):
         return v, e
 
 
-def geo_rows(evidence, graphs) -> tuple[np.ndarray, np.ndarray]:
-    """The boundary evidence of ``graphs`` (SegGraphs) in SGS-Net's row order: per graph the background
-    node (zeros and the flag), then its masks; per edge (i, j) two rows (both directions).
-    ``evidence``: a ``boundary_evidence.BoundaryEvidence`` of the frame."""
+def geo_inputs(evidence, graphs, device) -> dict[str, torch.Tensor]:
+    """SGS-Net's ``v_geo`` / ``e_geo`` keyword arguments for ``graphs`` (SegGraphs), on ``device``: the
+    boundary evidence in SGS-Net's row order, per graph the background node (zeros and the flag), then
+    its masks; per edge (i, j) two rows (both directions). ``evidence``: the frame's
+    ``boundary_evidence.BoundaryEvidence``."""
     from ..boundary_evidence import EDGE_DIM, NODE_DIM
 
     v_rows: list[np.ndarray] = []
@@ -90,7 +91,7 @@ def geo_rows(evidence, graphs) -> tuple[np.ndarray, np.ndarray]:
             e_rows += [f, f]
     v = np.stack(v_rows).astype(np.float32)
     e = np.stack(e_rows).astype(np.float32) if e_rows else np.zeros((0, EDGE_DIM), np.float32)
-    return v, e
+    return {"v_geo": torch.from_numpy(v).to(device), "e_geo": torch.from_numpy(e).to(device)}
 
 
 class SGSNet(nn.Module):
@@ -122,7 +123,7 @@ class SGSNet(nn.Module):
                 e_geo: Optional[torch.Tensor] = None) -> torch.Tensor:
         """v [Nn, d], e [Ne, d] (one row per directed edge), edge_index [2, Ne] into v,
         node_graph [Nn] → logits [num_graphs]. With ``cfg.sgs_geo``: v_geo [Nn, NODE_DIM + 1] and
-        e_geo [Ne, EDGE_DIM], the boundary evidence of each node and edge (``geo_rows``)."""
+        e_geo [Ne, EDGE_DIM], the boundary evidence of each node and edge (``geo_inputs``)."""
         if self.geo:
             if v_geo is None or e_geo is None:
                 raise ValueError("these SGS-Net weights weigh boundary evidence: pass v_geo and e_geo")

@@ -32,7 +32,7 @@ from ..graph import Mask, SegGraph
 from ..nets.config import NetConfig
 from ..nets.model import RiceNets, load_checkpoint, save_checkpoint
 from ..nets.node_encoder import pooled
-from ..nets.sgsnet import geo_rows
+from ..nets.sgsnet import geo_inputs
 from ..refiner import resolve_device
 from .examples import (SPLIT_PROFILES, candidate_tree, crop_labels, majority_label, masks_of, random_blob,
                        split_target)
@@ -246,7 +246,10 @@ class Trainer:
         if cfg.init:
             self.nets, _ = load_checkpoint(cfg.init, add={"sgs_geo": True} if cfg.sgs_geo else None)
         else:
-            self.nets = RiceNets(NetConfig.from_dict({**cfg.net, **({"sgs_geo": True} if cfg.sgs_geo else {})}))
+            net = dict(cfg.net)
+            if cfg.sgs_geo:
+                net["sgs_geo"] = True
+            self.nets = RiceNets(NetConfig.from_dict(net))
         if cfg.streams_off is not None:  # an ablation (or undoing one): set on the loaded networks too
             ncfg = dataclasses.replace(self.nets.cfg, streams_off=tuple(cfg.streams_off))
             self.nets.cfg = self.nets.streams.cfg = ncfg
@@ -450,10 +453,7 @@ class Trainer:
         v = emb[torch.tensor(vi, device=dev)]
         e = emb[torch.tensor(ei_rows, device=dev, dtype=torch.int64)] if ei_rows else emb.new_zeros((0, emb.shape[1]))
         ei = torch.tensor([src, dst], dtype=torch.int64, device=dev).reshape(2, -1)
-        geo = {}
-        if self.ncfg.sgs_geo:
-            vg, eg = geo_rows(enc.evidence, graphs)
-            geo = dict(v_geo=torch.from_numpy(vg).to(dev), e_geo=torch.from_numpy(eg).to(dev))
+        geo = geo_inputs(enc.evidence, graphs, dev) if self.ncfg.sgs_geo else {}
         logits = n.sgs(v, e, ei, torch.tensor(ng, device=dev), len(graphs), **geo)
         tgt = torch.from_numpy(targets).to(dev)
         loss = F.binary_cross_entropy_with_logits(logits, tgt)
