@@ -22,6 +22,7 @@ import torch
 from .blas import single_threaded_blas
 from .encoding import FrameEncoder
 from .graph import SegGraph
+from .licences import licence_of, shipped_checkpoints
 from .nets.config import NetConfig
 from .nets.model import RiceNets, load_checkpoint
 from .ops.graph_ops import DOUBT_KINDS, OpContext
@@ -147,6 +148,16 @@ class Refiner:
     @property
     def config(self) -> NetConfig:
         return self.nets.cfg
+
+    @property
+    def licence(self) -> dict:
+        """What these weights' licence allows: ``{"commercial_use": bool | None, "terms": str}``."""
+        return licence_of(self.meta)
+
+    @staticmethod
+    def shipped_weights() -> list[dict]:
+        """The checkpoints shipped with the package (the names ``load`` takes), each with its licence."""
+        return shipped_checkpoints(WEIGHTS_DIR, DEFAULT_WEIGHTS)
 
     @classmethod
     def load(cls, weights: Union[str, Path, None] = None, device: str = "auto",

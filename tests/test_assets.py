@@ -393,6 +393,7 @@ def test_realistic_frames_are_labelled_with_sensor_depth(realistic_run):
             assert o["source"] and o["licence"]
             kinds.add(o["kind"].split(":")[0])
         assert meta["assets"] and all(a["licence"] for a in meta["assets"])
+        assert "scikit-image" in {a["source"] for a in meta["assets"]}  # what printed labels draw on, too
         assert meta["camera"]["sensor"] == sensor.name and 0.1 < meta["camera"]["height_above_table"] < 2.0
     assert max(hole_fracs) > 0.0 and np.mean(hole_fracs) < 0.6
     assert "packaging" in kinds

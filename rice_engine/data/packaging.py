@@ -31,6 +31,8 @@ from PIL import Image, ImageDraw, ImageFont
 KINDS = ("box", "can", "jar", "bottle", "pouch")
 DEFAULT_KIND_WEIGHTS = {"box": 0.38, "can": 0.22, "jar": 0.08, "bottle": 0.17, "pouch": 0.15}
 SYSTEM_FONT_GLOBS = ("/usr/share/fonts/**/*.ttf", "/usr/share/fonts/**/*.otf")
+SYSTEM_FONT_LICENCE = "free font licence (the machine's fonts, e.g. Debian's font packages)"
+SKIMAGE_LICENCE = "CC0 / public domain (scikit-image's sample images)"
 SKIMAGE_PHOTOS = ("coffee", "chelsea", "astronaut", "rocket", "coins", "immunohistochemistry", "colorwheel",
                   "hubble_deep_field", "cat", "retina", "brick", "grass", "gravel")
 
@@ -46,12 +48,33 @@ class LabelResources:
     fonts: list[str] = field(default_factory=list)
     clipart: list[str] = field(default_factory=list)
     photos: list[str] = field(default_factory=list)
+    licences: dict[str, str] = field(default_factory=dict)  # file path → its licence (from the asset manifest)
 
     @classmethod
     def default(cls) -> "LabelResources":
         """Installed system fonts and scikit-image's photos; no clip art (procedural logos instead)."""
         fonts = sorted({f for g in SYSTEM_FONT_GLOBS for f in glob.glob(g, recursive=True)})
         return cls(fonts=fonts, clipart=[], photos=list(SKIMAGE_PHOTOS))
+
+    def provenance(self) -> list[dict]:
+        """The sources labels may be printed from, grouped by licence (a frame's ``meta["assets"]`` form)."""
+        seen: dict[tuple[str, str], dict] = {}
+
+        def add(source: str, licence: str, item: str) -> None:
+            e = seen.setdefault((source, licence), {"source": source, "licence": licence, "items": []})
+            if item not in e["items"]:
+                e["items"].append(item)
+
+        for f in self.fonts:
+            add("fonts", self.licences.get(f, SYSTEM_FONT_LICENCE), "label fonts")
+        for f in self.clipart:
+            add("clipart", self.licences.get(f, "unknown (clip art without a recorded licence)"), "label clip art")
+        for f in self.photos:
+            if "/" in f or "." in f:
+                add("textures", self.licences.get(f, "unknown (photo without a recorded licence)"), "label photos")
+            else:
+                add("scikit-image", SKIMAGE_LICENCE, f)
+        return list(seen.values())
 
 
 @functools.lru_cache(maxsize=256)

@@ -24,7 +24,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import cv2
 import numpy as np
@@ -32,6 +32,9 @@ import numpy as np
 from ..types import Frame
 from .frame_format import write_frame
 from .sensors import SENSOR_WEIGHTS, SENSORS, Sensor, projection_matrix, sensor_depth, sensor_rgb
+
+if TYPE_CHECKING:
+    from .packaging import LabelResources
 
 STYLE_VERSION = 1
 # what each scene object is drawn from, with and without an asset cache
@@ -181,6 +184,15 @@ class RealisticScene:
     distractors: list[dict[str, Any]] = field(default_factory=list)
 
 
+def label_resources(cfg: Any, library: Any) -> "LabelResources":
+    """What printed labels are drawn from: the asset library's fonts, clip art and photos of the scene's
+    asset split, or (no library) the machine's fonts and scikit-image's photos."""
+    from .packaging import LabelResources
+
+    return library.label_resources("train" if cfg.split == "train" else "heldout") if library else \
+        LabelResources.default()
+
+
 class _Builder:
     """Builds one realistic scene in the connected client ``pb`` (table top at z = 0)."""
 
@@ -189,9 +201,7 @@ class _Builder:
         self.split = "train" if cfg.split == "train" else "heldout"
         self.textures = library.textures(self.split) if library else []
         self.scanned = library.objects(self.split) if library else []
-        from .packaging import LabelResources
-
-        self.res = library.label_resources(self.split) if library else LabelResources.default()
+        self.res = label_resources(cfg, library)
         self._n = 0
         self.table_top: Optional[SurfacePick] = None  # set by room_and_table (camouflage copies its texture)
 
@@ -503,12 +513,14 @@ def render_realistic_view(pb: Any, cfg: Any, scene: RealisticScene, sensor: Sens
                                          "holes": {k: round(v, 5) for k, v in holes.items()}, "rgb": effects}
 
 
-def scene_assets(scene: RealisticScene) -> list[dict[str, Any]]:
-    """The distinct sources and licences a scene draws on (objects, surfaces, distractors)."""
+def scene_assets(scene: RealisticScene, labels: Optional["LabelResources"] = None) -> list[dict[str, Any]]:
+    """The distinct sources and licences a scene draws on (objects, surfaces, distractors, and what
+    printed labels may be drawn from: ``labels``, the builder's ``LabelResources``)."""
     seen: dict[tuple[str, str], dict[str, Any]] = {}
     items = [(o.source, o.licence, o.asset or o.name) for o in scene.objects]
     items += [(s["source"], s["licence"], s.get("texture", "")) for s in scene.surfaces.values()]
     items += [(d["source"], d["licence"], d.get("texture", d["kind"])) for d in scene.distractors]
+    items += [(e["source"], e["licence"], w) for e in (labels.provenance() if labels else []) for w in e["items"]]
     for src, lic, what in items:
         e = seen.setdefault((src, lic), {"source": src, "licence": lic, "items": []})
         if what and what not in e["items"]:
@@ -537,7 +549,7 @@ def generate_realistic_scene(cfg: Any, index: int, out: Path) -> dict[str, Any]:
             with _quiet_stdout():
                 scene = build_realistic_scene(pb, cfg, rng, Path(tmp), library)
             az0 = float(rng.uniform(0, 2 * np.pi))
-            assets = scene_assets(scene)
+            assets = scene_assets(scene, label_resources(cfg, library))
             n_labels = []
             for v in range(cfg.views):
                 view, _, cam = robot_camera(pb, rng, scene, sensor, intr, cfg.width, cfg.height, v, cfg.views, az0)

@@ -42,7 +42,8 @@ import numpy as np
 
 from ..types import Frame
 from .frame_format import write_frame
-from .realistic import SceneObject, _Builder, _choose, _textured_box, choose_sensor, pick_surface, scene_assets
+from .realistic import (SceneObject, _Builder, _choose, _textured_box, choose_sensor, label_resources, pick_surface,
+                        scene_assets)
 from .sensors import Sensor, _smooth_field, projection_matrix, sensor_depth, sensor_rgb
 
 STYLE_VERSION = 1
@@ -422,7 +423,7 @@ def generate_shelf_scene(cfg: Any, index: int, out: Path) -> dict[str, Any]:
         with tempfile.TemporaryDirectory(prefix="rice_shelf_") as tmp:
             with _quiet_stdout():
                 scene = build_shelf_scene(pb, cfg, rng, Path(tmp), library)
-            assets = scene_assets(scene)  # type: ignore[arg-type]  (same fields as a RealisticScene)
+            assets = scene_assets(scene, label_resources(cfg, library))  # type: ignore[arg-type]  (a RealisticScene's fields)
             n_labels = []
             for v in range(cfg.views):
                 view, _, cam = shelf_camera(pb, rng, scene, sensor, intr, cfg.width, cfg.height, v, cfg.views)

@@ -341,6 +341,20 @@ _OBJECT_PHOTOS = ("astronaut", "chelsea", "coffee", "rocket", "immunohistochemis
 _SURFACE_PHOTOS = ("brick", "grass", "gravel", "moon", "table/table.png", "tray/tray.jpg")
 
 
+def default_style_assets() -> list[dict[str, Any]]:
+    """What a default-style scene may draw on, by source and licence (every frame's ``meta["assets"]``,
+    read by ``rice train`` to state its weights' licence; see ``rice_engine.train.provenance``)."""
+    from .packaging import SKIMAGE_LICENCE
+
+    photos = list(_OBJECT_PHOTOS + _SURFACE_PHOTOS)
+    return [{"source": "pybullet_data", "licence": "zlib (pybullet_data)",
+             "items": ["random_urdfs", *sorted(SHIPPED_MESHES)] + [n for n in photos if "." in n]},
+            {"source": "procedural", "licence": "generated (rice_engine)",
+             "items": ["primitives", *sorted((set(OBJECT_TEXTURES) | set(SURFACE_TEXTURES)) - {"photo", "surface_photo"}),
+                       "OpenCV Hershey fonts"]},
+            {"source": "scikit-image", "licence": SKIMAGE_LICENCE, "items": [n for n in photos if "." not in n]}]
+
+
 @functools.lru_cache(maxsize=None)
 def _photo(name: str) -> Optional[np.ndarray]:
     """uint8 RGB photo/texture bundled with scikit-image (a name) or pybullet_data (a path); no download."""
@@ -785,6 +799,7 @@ def generate_default_scene(cfg: SynthConfig, index: int, out: Path) -> dict[str,
                     "table": {"height": 0.0, "size": list(scene.table_size)},
                     "lighting": scene.light,
                     "objects": objs,
+                    "assets": default_style_assets(),
                 }
                 write_frame(sdir / f"view_{v}", Frame(rgb=rgb, depth=depth, intrinsics=intr), labels=labels,
                             extra_meta=extra)

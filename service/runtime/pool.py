@@ -241,6 +241,13 @@ class WorkerPool:
                 return w.info["version"]
         return ""
 
+    def _first_info(self, key: str, empty: Any = None) -> Any:
+        """``key`` of the first worker that reported it at start-up (every worker loads the same weights)."""
+        for w in self._workers.values():
+            if w.info.get(key):
+                return w.info[key]
+        return empty
+
     def worker_pids(self) -> dict[int, Optional[int]]:
         return {s: w.pid for s, w in self._workers.items() if w.state != "dead"}
 
@@ -262,7 +269,8 @@ class WorkerPool:
         return {"ready": self.ready, "draining": self._draining, "slots": len(self._slots),
                 "ready_workers": self.ready_count, "busy_workers": self.busy_count,
                 "queue_depth": len(self._queue), "queue_size": self.settings.queue_size, "workers": workers,
-                "model_version": self.model_version}
+                "model_version": self.model_version, "model_licence": self._first_info("licence"),
+                "shipped_weights": self._first_info("shipped", [])}
 
     def _saturated(self) -> bool:
         return len(self._queue) >= self.settings.queue_size and not self._idle_workers()

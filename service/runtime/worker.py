@@ -292,10 +292,12 @@ def worker_main(conn: Connection, slot: int, device: str, cfg: dict[str, Any]) -
     gc.collect()
     gc.freeze()
     accepts_stop = "should_stop" in inspect.signature(engine.refine).parameters
+    shipped = getattr(engine, "shipped_weights", None)
     chan.send(("ready", {"pid": os.getpid(), "device": str(getattr(engine, "device", device)),
                          "version": str(getattr(engine, "version", "")), "load_s": time.perf_counter() - t0,
                          "warm_up_s": warm_s, "bound_device": bound,
-                         "threads": int(cfg.get("threads", 1)), "cancellable": accepts_stop}))
+                         "threads": int(cfg.get("threads", 1)), "cancellable": accepts_stop,
+                         "licence": getattr(engine, "licence", None), "shipped": shipped() if shipped else []}))
     log.info("worker ready", extra={"load_s": round(load_s, 3), "warm_up_s": round(warm_s, 3), "bound_device": bound})
 
     governor = None

@@ -75,4 +75,6 @@ class AssetLibrary:
         sk = list(SKIMAGE_PHOTOS)
         k = int(round(len(sk) * (1 - HELDOUT_FRACTION)))
         photos += sk[:k] if split == "train" else sk[k:]
-        return LabelResources(fonts=fonts, clipart=clip, photos=photos)
+        licences = {self._path(e["path"]): e["licence"] for kind in ("fonts", "clipart", "textures")
+                    for e in self._select(kind, split) if e.get("licence")}
+        return LabelResources(fonts=fonts, clipart=clip, photos=photos, licences=licences)

@@ -1,4 +1,4 @@
-"""``GET /v1/models``: model version, devices, limits and defaults."""
+"""``GET /v1/models``: model version and licence, the shipped weights, devices, limits and defaults."""
 
 from __future__ import annotations
 
@@ -21,6 +21,10 @@ async def models(settings: SettingsDep, pool: PoolDep):
         "model_version": snap["model_version"],
         "engine": settings.engine,
         "weights": settings.weights or "shipped",
+        # what the served weights' licence allows, and every shipped checkpoint with its own
+        # (``--weights NAME`` picks one; model card: rice_engine/weights/README.md)
+        "licence": snap.get("model_licence"),
+        "shipped_weights": snap.get("shipped_weights", []),
         "devices": [{"slot": w["slot"], "device": w["device"], "state": w["state"]} for w in snap["workers"]],
         "limits": {k: getattr(settings, k) for k in LIMITS},
         "limits_policy": {"clamped": ["budget.max_nodes", "budget.max_edges", "budget.deadline_ms",
