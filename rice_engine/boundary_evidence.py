@@ -14,7 +14,9 @@ and summarises it per mask (a node) and per touching pair (an edge):
 - ``node_features``: how much of that evidence runs *inside* a mask (a merge of two objects holds
   their boundary), how well its outline follows it, and how much of the mask has depth;
 - ``pair_features``: how much evidence lies along the boundary two masks share, and the depth gap
-  between the two sides there (a cut along a print has neither).
+  between the two sides there (a cut along a print has neither);
+- ``BoundaryEvidence.crops``: the map under network crops, for SplitNet (``cfg.split_geo``), whose
+  proposals and merge seams then follow the surfaces too.
 
 The numbers are fixed transforms, not fitted to any real frame; SGS-Net learns their weight on
 synthetic scenes. ``cut_discontinuity`` (geometry) stays the hard on/off check of a split's cut.
@@ -27,7 +29,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from .graph import Mask
+from .graph import Mask, crop_image
 
 NODE_DIM = 4
 EDGE_DIM = 4
@@ -133,6 +135,24 @@ class BoundaryEvidence:
         self.map = boundary_map(xyz, valid)
         self._nodes: dict[bytes, np.ndarray] = {}
         self._pairs: dict[tuple[bytes, bytes], np.ndarray] = {}
+        self._maxed: dict[int, np.ndarray] = {}  # the map max-filtered k × k, for crops (k = 1, 2, 4, 8)
+
+    def crops(self, boxes: list[tuple[float, float, float, float]], size: int) -> np.ndarray:
+        """float32 [N, size, size]: the map under each crop ``box`` (x0, y0, x1, y1, as the networks'
+        crops). The map is max-filtered to the crop's scale first (2, 4 or 8 px), so that a boundary one
+        pixel wide survives the nearest-pixel subsampling."""
+        out = np.zeros((len(boxes), size, size), np.float32)
+        for i, box in enumerate(boxes):
+            scale = max(box[2] - box[0], box[3] - box[1]) / size
+            k = next((k for k in (1, 2, 4, 8) if k >= scale), 8)
+            out[i] = crop_image(self._pooled(k), box, size)
+        return out
+
+    def _pooled(self, k: int) -> np.ndarray:
+        hit = self._maxed.get(k)
+        if hit is None:
+            hit = self._maxed[k] = self.map if k == 1 else cv2.dilate(self.map, np.ones((k, k), np.uint8))
+        return hit
 
     def node(self, m: Mask) -> np.ndarray:
         """float32 [NODE_DIM]: inside edge length (edge pixels of the eroded mask / √area, /4),

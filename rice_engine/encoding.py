@@ -207,7 +207,9 @@ class FrameEncoder:
                     raise DeadlineReached(f"{len(items) - start} crops left at the deadline")
                 feat, xyz, msk = crop_tensors(self.features, self.xyz, part, self.hw, self.cfg.crop,
                                               self.offsets, pad_to=self.chunk)
-                res = self.nets.encode(feat, xyz, msk, need_split=need_split, keep_pooled=self.keep_pooled)
+                bnd = self._boundary(part) if (need_split and self.cfg.split_geo) else None
+                res = self.nets.encode(feat, xyz, msk, need_split=need_split, keep_pooled=self.keep_pooled,
+                                       boundary=bnd)
                 # the SplitNet maps go to the host (split sampling is numpy); the embeddings stay on
                 # the device for DeleteNet and SGS-Net (on the CPU that is where they are anyway)
                 prob = torch.sigmoid(res["split"][:, 0]).cpu().numpy() if need_split else None
@@ -223,6 +225,12 @@ class FrameEncoder:
         self.net_time += time.perf_counter() - t
         self.crops_encoded += len(items)
         return out
+
+    def _boundary(self, part: Sequence[Item]) -> torch.Tensor:
+        """[chunk, 1, s, s]: the boundary map under the chunk's crops (zero rows for the padding)."""
+        crops = np.zeros((self.chunk, 1, self.cfg.crop, self.cfg.crop), np.float32)
+        crops[:len(part), 0] = self.evidence.crops([it.box for it in part], self.cfg.crop)
+        return to_device(torch.from_numpy(crops), self.features[0].device)
 
     def _chunk_estimate(self, need_split: bool) -> float:
         """The longest chunk of this kind so far (a decoder chunk: at least the longest encoder-only one)."""
@@ -306,7 +314,7 @@ class FrameEncoder:
     @functools.cached_property
     def evidence(self):
         """The frame's geometric boundary evidence (``boundary_evidence.BoundaryEvidence``), made on
-        first use: only SGS-Net weights with ``cfg.sgs_geo`` ask for it."""
+        first use: only weights with ``cfg.sgs_geo`` or ``cfg.split_geo`` ask for it."""
         from .boundary_evidence import BoundaryEvidence
 
         return BoundaryEvidence(self.xyz, self.valid)

@@ -184,6 +184,7 @@ def test_the_shipped_evidence_weights_judge_by_the_surface_not_the_colour():
 
     import rice_engine
     from rice_engine.encoding import FrameEncoder
+    from rice_engine.licences import licence_of
     from rice_engine.nets.model import load_checkpoint
     from rice_engine.tree import score_graphs
     from rice_engine.types import RefineParams
@@ -191,7 +192,7 @@ def test_the_shipped_evidence_weights_judge_by_the_surface_not_the_colour():
     torch.set_num_threads(1)
     nets, meta = load_checkpoint(Path(rice_engine.__file__).parent / "weights" / "rice_v1_geo.pt")
     nets.eval()
-    assert nets.cfg.sgs_geo and "non-commercial" in meta["licence"]
+    assert nets.cfg.sgs_geo and licence_of(meta)["commercial_use"] is False
     left, right = rect(30, 30, 90, 80), rect(30, 80, 90, 130)
     rgb = np.full((H, W, 3), 90, np.uint8)
     rgb[left], rgb[right] = (200, 40, 40), (40, 40, 200)
@@ -225,3 +226,62 @@ def test_a_shipped_checkpoint_loads_by_name():
     assert r.nets.cfg.sgs_geo and r.version.startswith("rice_geo@")
     with pytest.raises(FileNotFoundError, match="no_such_weights"):
         Refiner.load("no_such_weights", device="cpu")
+
+
+# --------------------------------------------------------------------------- SplitNet's evidence
+def test_a_thin_boundary_survives_the_crop_at_every_scale():
+    z = flat()
+    z[:, 81:] = 0.75  # a step between columns 80 and 81: a line two pixels wide in the map
+    ev = BoundaryEvidence(cloud(z), valid_of(cloud(z)))
+    s = 16
+    for box in ((72, 40, 88, 56), (40, 20, 120, 100), (0, 0, 160, 120)):  # 1, 5 and 10 map pixels per crop pixel
+        crop = ev.crops([box], s)[0]
+        assert crop.shape == (s, s) and crop.max() == 1.0, box
+        cols = np.flatnonzero(crop.max(axis=0) > 0)
+        px = (box[2] - box[0]) / s  # where the step falls in the crop, and how far the max filter spreads it
+        assert abs(cols.mean() - (80.5 - box[0]) / px) <= 0.5 + 8 / px, (box, cols)
+    assert not ev.crops([(0, 0, 60, 60)], s).any()  # away from the step: nothing
+
+
+def test_splitnet_evidence_head_starts_at_zero_and_then_reads_the_map(tmp_path):
+    from rice_engine.encoding import FrameEncoder
+    from rice_engine.nets.config import NetConfig
+    from rice_engine.nets.model import RiceNets, load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    path = tmp_path / "base.pt"
+    save_checkpoint(RiceNets(NetConfig(), pretrained=False), path, half=False)
+    a, _ = load_checkpoint(path)
+    b, _ = load_checkpoint(path, add={"split_geo": True})
+    assert b.cfg.split_geo and not a.cfg.split_geo
+    z = flat()
+    left, right = rect(30, 30, 90, 80), rect(30, 80, 90, 130)
+    z[left], z[right] = 0.70, 0.74
+    rgb = np.full((H, W, 3), 128, np.uint8)
+    both = Mask.from_full(left | right, "test")
+
+    def split_map(nets):
+        enc = FrameEncoder(nets.eval(), rgb, cloud(z), device=torch.device("cpu"), cache=False)
+        it = enc.mask_item(both, True)
+        return enc.ensure([it])[it.key].split, enc
+
+    pa, _ = split_map(a)
+    pb, enc = split_map(b)
+    assert np.array_equal(pa, pb)  # zero-initialised: exactly what SplitNet predicted before
+    assert "evidence" in enc.__dict__  # … although it did read the boundary map
+    with torch.no_grad():  # "trained" to read only the map: the boundary moves where the map has one
+        first, last = b.split.geo[0][0], b.split.geo[-1]
+        first.weight.zero_()
+        first.weight[:, -1, 1, 1] = 5.0  # (the last input channel is the map)
+        last.weight.zero_()
+        last.weight[0, :, 1, 1] = 1.0
+    pc, _ = split_map(b)
+    box = enc.mask_item(both, True).box  # x0, y0, x1, y1 of the crop
+    n = pc.shape[0]
+    xs = box[0] + (np.arange(n) + 0.5) * (box[2] - box[0]) / n
+    ys = box[1] + (np.arange(n) + 0.5) * (box[3] - box[1]) / n
+    inside = (ys[:, None] > 38) & (ys[:, None] < 82) & (xs[None] > 38) & (xs[None] < 122)  # off the outline
+    gain = pc - pa
+    at_step = inside & (np.abs(xs[None] - 80) < 3)
+    away = inside & (np.abs(xs[None] - 80) > 12)
+    assert gain[at_step].min() > gain[away].max() + 0.05, (gain[at_step].min(), gain[away].max())

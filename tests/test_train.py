@@ -54,6 +54,7 @@ def test_twenty_steps_decrease_the_loss_and_resume(tiny_dataset, tmp_path):
     assert len(_rows(out, 2)) == 6
     r = Refiner.load(final)
     assert r.version.startswith("rice@")
+    assert r.licence["commercial_use"] is None  # these frames record no sources: unknown, not "free"
     assert final.stat().st_size < 25 * 2**20
 
 
@@ -144,3 +145,22 @@ def test_stage2_trees_rooted_in_the_classical_segmenter(tiny_dataset, tmp_path, 
     Trainer(cfg).run(stages=(2,))
     assert len(calls) == 3
     assert len(_rows(tmp_path / "run", 2)) == 3
+
+
+def test_stage1_trains_splitnets_boundary_head_from_shipped_weights(tiny_dataset, tmp_path):
+    import torch
+
+    from rice_engine.nets.config import NetConfig
+    from rice_engine.nets.model import RiceNets, load_checkpoint, save_checkpoint
+    from rice_engine.train.trainer import TrainConfig, Trainer
+
+    torch.manual_seed(0)
+    init = tmp_path / "init.pt"
+    save_checkpoint(RiceNets(NetConfig(), pretrained=False), init, half=False)
+    cfg = TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "run"), steps1=4, steps2=0, lr=1e-3, seed=0,
+                      max_split_masks=8, max_delete_masks=8, depth_noise=False, init=str(init), split_geo=True)
+    tr = Trainer(cfg)
+    assert tr.nets.cfg.split_geo and not tr.nets.split.geo[-1].weight.any()  # starts at zero …
+    final = tr.run(stages=(1,))
+    nets, _ = load_checkpoint(final)
+    assert nets.cfg.split_geo and nets.split.geo[-1].weight.any()  # … and learns

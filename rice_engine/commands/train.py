@@ -41,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sgs-geo", action="store_true",
                    help="SGS-Net also weighs geometric boundary evidence (depth steps, concave creases) of every node "
                         "and edge; with --init, its new heads start at zero (the networks score as before)")
+    p.add_argument("--split-geo", action="store_true",
+                   help="SplitNet also sees the crop of the geometric boundary map (depth steps, concave creases), "
+                        "so its proposals and the merge scores follow the surfaces; with --init, its new head starts "
+                        "at zero (SplitNet predicts as before)")
     p.add_argument("--max-graphs", type=int, default=32, help="stage 2: candidate graphs per frame")
     p.add_argument("--ship", default=None, help="copy the final weights here (e.g. rice_engine/weights/rice_v1.pt)")
     p.set_defaults(func=run)
@@ -56,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
                       delete_only=args.delete_only, pair_weight=args.pair_weight,
                       gt_root_share=args.gt_root_share, classical_root_share=args.classical_root_share,
                       streams_off=None if args.streams_off is None else tuple(x for x in args.streams_off.split(',') if x.strip()), max_graphs=args.max_graphs,
-                      sgs_geo=args.sgs_geo)
+                      sgs_geo=args.sgs_geo, split_geo=args.split_geo)
     stages = tuple(int(s) for s in args.stages.split(",") if s.strip())
     final = Trainer(cfg).run(stages)
     print(f"weights: {final}")

@@ -36,6 +36,8 @@ class NetConfig:
     streams_off: tuple[str, ...] = ()
     # SGS-Net also weighs geometric boundary evidence (rice_engine.boundary_evidence) of every node and edge
     sgs_geo: bool = False
+    # SplitNet also sees the crop of the boundary map (a depth jump or a concave crease under each pixel)
+    split_geo: bool = False
 
     def __post_init__(self) -> None:
         bad = [s for s in self.streams_off if s not in STREAMS]

@@ -43,16 +43,18 @@ class RiceNets(nn.Module):
         return self.adapter(self.backbone(rgb))
 
     def encode(self, rgb_feat: torch.Tensor, xyz: torch.Tensor, mask: torch.Tensor,
-               need_split: bool = True, keep_pooled: bool = False) -> dict[str, Any]:
+               need_split: bool = True, keep_pooled: bool = False,
+               boundary: Optional[torch.Tensor] = None) -> dict[str, Any]:
         """Crops [B,C,s,s], [B,3,s,s], [B,1,s,s] → {"delete": [B,Dd], "sgs": [B,d], "split": [B,1,s,s] logits}
-        (and "pooled", the streams' pooled features, with ``keep_pooled``)."""
+        (and "pooled", the streams' pooled features, with ``keep_pooled``); ``boundary`` [B,1,s,s]: the
+        boundary map's crops, for SplitNet with ``cfg.split_geo``."""
         streams = self.streams(rgb_feat, xyz, mask)
         feats = pooled(streams)
         out: dict[str, Any] = {"delete": self.delete_head(feats), "sgs": self.sgs.embed(feats)}
         if keep_pooled:
             out["pooled"] = feats
         if need_split:
-            out["split"] = self.split(streams)
+            out["split"] = self.split(streams, boundary)
         return out
 
     def param_counts(self) -> dict[str, int]:
@@ -94,7 +96,7 @@ def update_checkpoint_meta(path: Path | str, **changes: Any) -> dict[str, Any]:
 
 
 # modules a checkpoint may lack when a config switch adds them (they start at zero: see SGSNet.geo_v)
-ADDABLE_PREFIXES = {"sgs_geo": ("sgs.geo_v.", "sgs.geo_e.")}
+ADDABLE_PREFIXES = {"sgs_geo": ("sgs.geo_v.", "sgs.geo_e."), "split_geo": ("split.geo.",)}
 
 
 def load_checkpoint(path: Path | str, map_location: str = "cpu",

@@ -27,6 +27,8 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from ..data.frame_format import list_frames, read_frame
+from ..boundary_evidence import BoundaryEvidence
+from .provenance import data_licences, weights_licence
 from ..encoding import Item, bg_item, crop_tensors, mask_item
 from ..graph import Mask, SegGraph
 from ..nets.config import NetConfig
@@ -65,6 +67,7 @@ class TrainConfig:
     classical_root_share: float = 0.0  # stage-2 roots from the bundled classical segmenter (rice_engine.initial)
     init: Optional[str] = None  # start from these weights (e.g. to retrain only stage 2)
     sgs_geo: bool = False  # with init: give SGS-Net the boundary-evidence heads (zero at the start) to train
+    split_geo: bool = False  # … and SplitNet its boundary-map head (trained in stage 1)
     # SplitNet pixel loss: "balanced" (paper: BCE weighted by inverse class frequency) or "plain"
     # (mean BCE, as the reference code); see docs/method.md for the measured comparison.
     split_loss: str = "balanced"
@@ -244,12 +247,15 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)
         if cfg.init:
-            self.nets, _ = load_checkpoint(cfg.init, add={"sgs_geo": True} if cfg.sgs_geo else None)
+            add = {k: True for k in ("sgs_geo", "split_geo") if getattr(cfg, k)}
+            self.nets, self.init_meta = load_checkpoint(cfg.init, add=add or None)
         else:
             net = dict(cfg.net)
-            if cfg.sgs_geo:
-                net["sgs_geo"] = True
+            for k in ("sgs_geo", "split_geo"):
+                if getattr(cfg, k):
+                    net[k] = True
             self.nets = RiceNets(NetConfig.from_dict(net))
+            self.init_meta: Optional[dict] = None  # from scratch: only the data decides the licence
         if cfg.streams_off is not None:  # an ablation (or undoing one): set on the loaded networks too
             ncfg = dataclasses.replace(self.nets.cfg, streams_off=tuple(cfg.streams_off))
             self.nets.cfg = self.nets.streams.cfg = ncfg
@@ -324,7 +330,11 @@ class Trainer:
         ns = len(sm)
         total = torch.zeros((), device=self.device)
         if ns:
-            logits = n.split([[t[:ns] for t in st] for st in streams])[:, 0]
+            bnd = None
+            if self.ncfg.split_geo:  # the frame's boundary map under the SplitNet crops
+                ev = BoundaryEvidence(xyz, xyz[..., 2] > 0)
+                bnd = torch.from_numpy(ev.crops([it.box for it in items[:ns]], s))[:, None].to(self.device)
+            logits = n.split([[t[:ns] for t in st] for st in streams], bnd)[:, 0]
             tgt = torch.from_numpy(np.stack([split_target(it.mask, crop_labels(gt, it.box, s)) for it in items[:ns]]))
             valid = msk[:ns, 0]
             valid = F.max_pool2d(valid[:, None], 3, 1, 1)[:, 0]  # the mask and a 1-px rim
@@ -531,9 +541,11 @@ class Trainer:
                 self.nets.load_state_dict(st["nets"], strict=True)
             self.run_stage(2, self.cfg.steps2)
         final = self.out / "rice.pt"
+        data = data_licences(self.cfg.data)  # what the frames were made of → what the weights may be used for
         meta = {"name": "rice", "steps1": self.cfg.steps1, "steps2": self.cfg.steps2, "data": self.cfg.data,
                 "frames": len(self.source.frames), "wall_s_this_run": time.time() - t0,
-                "device": str(self.device), "params": self.nets.param_counts()}
+                "device": str(self.device), "params": self.nets.param_counts(), "data_licences": data,
+                "licence": weights_licence(data, self.init_meta, Path(self.cfg.init).name if self.cfg.init else "")}
         save_checkpoint(self.nets, final, meta)
         plot_curves(self.log_path, self.out / "loss.png")
         return final
