@@ -139,12 +139,12 @@ class BoundaryEvidence:
 
     def crops(self, boxes: list[tuple[float, float, float, float]], size: int) -> np.ndarray:
         """float32 [N, size, size]: the map under each crop ``box`` (x0, y0, x1, y1, as the networks'
-        crops). The map is max-filtered to the crop's scale first (2, 4 or 8 px), so that a boundary one
+        crops). The map is max-filtered to the crop's scale first (2, 4, 8 or 16 px), so that a boundary one
         pixel wide survives the nearest-pixel subsampling."""
         out = np.zeros((len(boxes), size, size), np.float32)
         for i, box in enumerate(boxes):
             scale = max(box[2] - box[0], box[3] - box[1]) / size
-            k = next((k for k in (1, 2, 4, 8) if k >= scale), 8)
+            k = next((k for k in (1, 2, 4, 8, 16) if k >= scale), 16)
             out[i] = crop_image(self._pooled(k), box, size)
         return out
 

@@ -53,11 +53,14 @@ def test_every_shipped_checkpoint_states_its_licence_and_the_card_names_it() -> 
         assert f"{r['name']}.pt" in card, r["name"]
     # at least one shipped set of weights is free of the non-commercial training assets (issue #25 item 6)
     assert any(r["licence"]["commercial_use"] for r in rows)
-    # a checkpoint that learned from the HOPE scans (CC BY-NC-SA) never claims commercial use
+    # a checkpoint whose recorded training sources include a non-commercial one never claims commercial use
     for r in rows:
         meta = read_meta(WEIGHTS_DIR / f"{r['name']}.pt")
-        if "hope" in str(meta.get("data", "")).lower() or "NC-SA" in r["licence"]["terms"]:
+        sources = (meta.get("data_licences") or {}).get("sources", [])
+        if any(s["commercial_use"] is False for s in sources) or "NC-SA" in r["licence"]["terms"]:
             assert r["licence"]["commercial_use"] is False, r["name"]
+        if r["licence"]["commercial_use"]:  # … and one that claims it says what it learned from
+            assert sources and all(s["commercial_use"] is True for s in sources), r["name"]
 
 
 def test_loaded_refiner_reports_its_licence() -> None:

@@ -88,5 +88,5 @@ def test_default_style_frames_record_their_sources(tmp_path) -> None:
     cfg = SynthConfig(split="train", seed=3, width=96, height=72, views=1, min_objects=3, max_objects=4)
     generate_default_scene(cfg, 0, tmp_path)
     meta = json.loads(next(tmp_path.glob("scene_*/view_0/meta.json")).read_text())
-    assert meta["assets"] == default_style_assets()
+    assert meta["assets"] == default_style_assets("train")
     assert data_licences([tmp_path])["commercial_use"] is True

@@ -31,8 +31,17 @@ from PIL import Image, ImageDraw, ImageFont
 KINDS = ("box", "can", "jar", "bottle", "pouch")
 DEFAULT_KIND_WEIGHTS = {"box": 0.38, "can": 0.22, "jar": 0.08, "bottle": 0.17, "pouch": 0.15}
 SYSTEM_FONT_GLOBS = ("/usr/share/fonts/**/*.ttf", "/usr/share/fonts/**/*.otf")
-SYSTEM_FONT_LICENCE = "free font licence (the machine's fonts, e.g. Debian's font packages)"
-SKIMAGE_LICENCE = "CC0 / public domain (scikit-image's sample images)"
+# scikit-image's sample images: the terms each one's docstring states; the package itself is BSD-3-Clause
+# ("Files: *" in its LICENSE.txt), which is all that covers the images whose origin it does not state
+_SK_CC0, _SK_PD = "CC0 (scikit-image sample image)", "public domain (scikit-image sample image)"
+SKIMAGE_LICENCES = {
+    "astronaut": _SK_PD, "camera": _SK_CC0, "coffee": _SK_CC0, "chelsea": _SK_CC0, "cat": _SK_CC0,
+    "rocket": _SK_PD, "hubble_deep_field": _SK_PD, "text": _SK_PD, "retina": _SK_CC0, "brick": _SK_CC0,
+    "grass": _SK_CC0, "gravel": _SK_CC0,
+    "coins": "no known copyright restrictions (scikit-image sample image)",
+    "immunohistochemistry": "no known copyright restrictions (scikit-image sample image)",
+}
+SKIMAGE_UNSTATED = "BSD-3-Clause (scikit-image's package licence; the sample image's own origin is not stated)"
 SKIMAGE_PHOTOS = ("coffee", "chelsea", "astronaut", "rocket", "coins", "immunohistochemistry", "colorwheel",
                   "hubble_deep_field", "cat", "retina", "brick", "grass", "gravel")
 
@@ -66,15 +75,50 @@ class LabelResources:
                 e["items"].append(item)
 
         for f in self.fonts:
-            add("fonts", self.licences.get(f, SYSTEM_FONT_LICENCE), "label fonts")
+            add("fonts", self.licences.get(f) or system_font_licence(f), "label fonts")
         for f in self.clipart:
             add("clipart", self.licences.get(f, "unknown (clip art without a recorded licence)"), "label clip art")
         for f in self.photos:
             if "/" in f or "." in f:
                 add("textures", self.licences.get(f, "unknown (photo without a recorded licence)"), "label photos")
             else:
-                add("scikit-image", SKIMAGE_LICENCE, f)
+                add("scikit-image", SKIMAGE_LICENCES.get(f, SKIMAGE_UNSTATED), f)
         return list(seen.values())
+
+
+def skimage_sources(names: Sequence[str]) -> list[dict]:
+    """``meta["assets"]`` entries for scikit-image sample images, grouped by the terms each one states."""
+    seen: dict[str, dict] = {}
+    for n in names:
+        lic = SKIMAGE_LICENCES.get(n, SKIMAGE_UNSTATED)
+        seen.setdefault(lic, {"source": "scikit-image", "licence": lic, "items": []})["items"].append(n)
+    return list(seen.values())
+
+
+@functools.lru_cache(maxsize=1)
+def _font_packages() -> dict[str, str]:
+    """Font file → the Debian package that installed it (empty without dpkg)."""
+    import shutil
+    import subprocess
+
+    fonts = sorted({f for g in SYSTEM_FONT_GLOBS for f in glob.glob(g, recursive=True)})
+    if not fonts or not shutil.which("dpkg-query"):
+        return {}
+    out = subprocess.run(["dpkg-query", "-S", *fonts], capture_output=True, text=True, timeout=60).stdout
+    owners = {}
+    for line in out.splitlines():
+        pkg, _, path = line.partition(": ")
+        owners[path.strip()] = pkg.split(":")[0].strip()
+    return owners
+
+
+def system_font_licence(path: str) -> str:
+    """What is known of a machine font's terms: free when Debian's main archive installed it (a
+    ``fonts-*`` package that is not marked non-free), unknown otherwise."""
+    pkg = _font_packages().get(path, "")
+    if pkg.startswith("fonts-") and "nonfree" not in pkg and "non-free" not in pkg:
+        return f"free font licence (Debian package {pkg})"
+    return "unknown (a font no Debian font package installed)"
 
 
 @functools.lru_cache(maxsize=256)

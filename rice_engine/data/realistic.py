@@ -238,7 +238,7 @@ class _Builder:
                 _textured_box(pb, [0.025, 0.025, h / 2], [sx * (tx / 2 - 0.06), sy * (ty / 2 - 0.06), floor_z + h / 2],
                               leg_tex, 4.0, False)
         distractors = self._around(tx, ty, floor_z, room)
-        return (tx, ty), {"floor": floor.info, "wall": wall.info, "table": top.info}, distractors
+        return (tx, ty), {"floor": floor.info, "wall": wall.info, "table": top.info, "table_legs": leg.info}, distractors
 
     def _around(self, tx: float, ty: float, floor_z: float, room: float) -> list[dict[str, Any]]:
         """Furniture-like boxes around the table (chairs, cabinets, cartons, a monitor): background."""
@@ -277,15 +277,17 @@ class _Builder:
                 img = label_texture(rng, 300, 400, self.res, "front")
             else:
                 w, d = rng.uniform(0.3, 0.45), rng.uniform(0.25, 0.35)
-                img = pick_surface(rng, self.textures, {"cloth": 0.6, "wood": 0.2, "paper": 0.2}, 256).image
+                mat = pick_surface(rng, self.textures, {"cloth": 0.6, "wood": 0.2, "paper": 0.2}, 256)
+                img = mat.image
             t = float(rng.uniform(0.0008, 0.003))
             x = float(rng.uniform(-tx / 2 + w / 2, tx / 2 - w / 2))
             y = float(rng.uniform(-ty / 2 + d / 2, ty / 2 - d / 2))
             orn = self.pb.getQuaternionFromEuler([0, 0, float(rng.uniform(0, np.pi))])
             # UVs 0..1 over the top face: the printed sheet once
             _textured_box(self.pb, [w / 2, d / 2, t / 2], [x, y, t / 2], self.load_texture(img), 1.0 / max(w, d), True, orn)
-            out.append({"kind": kind, "size": [round(w, 3), round(d, 3), round(t, 4)], "source": "procedural",
-                        "licence": PROCEDURAL_LICENCE})
+            src = mat.info if kind == "placemat" else {"source": "procedural", "licence": PROCEDURAL_LICENCE}
+            out.append({"kind": kind, "size": [round(w, 3), round(d, 3), round(t, 4)], "source": src["source"],
+                        "licence": src["licence"], **({"texture": src["texture"]} if "texture" in src else {})})
         return out
 
     # -- objects

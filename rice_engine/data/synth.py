@@ -341,18 +341,25 @@ _OBJECT_PHOTOS = ("astronaut", "chelsea", "coffee", "rocket", "immunohistochemis
 _SURFACE_PHOTOS = ("brick", "grass", "gravel", "moon", "table/table.png", "tray/tray.jpg")
 
 
-def default_style_assets() -> list[dict[str, Any]]:
-    """What a default-style scene may draw on, by source and licence (every frame's ``meta["assets"]``,
-    read by ``rice train`` to state its weights' licence; see ``rice_engine.train.provenance``)."""
-    from .packaging import SKIMAGE_LICENCE
+# pybullet_data is zlib as a whole; the Stanford bunny keeps its own terms (and is a test-split object)
+MESH_LICENCES = {"bunny": "Stanford 3D Scanning Repository terms (research use; non-commercial without permission)"}
+
+
+def default_style_assets(split: str = "train") -> list[dict[str, Any]]:
+    """What a default-style scene of ``split`` may draw on, by source and licence (every frame's
+    ``meta["assets"]``, read by ``rice train`` to state its weights' licence; ``rice_engine.train.provenance``)."""
+    from .packaging import skimage_sources
 
     photos = list(_OBJECT_PHOTOS + _SURFACE_PHOTOS)
+    meshes = sorted(n for n, v in SHIPPED_MESHES.items() if v[2] == split)
+    own = [{"source": "pybullet_data", "licence": MESH_LICENCES[n], "items": [n]} for n in meshes if n in MESH_LICENCES]
     return [{"source": "pybullet_data", "licence": "zlib (pybullet_data)",
-             "items": ["random_urdfs", *sorted(SHIPPED_MESHES)] + [n for n in photos if "." in n]},
+             "items": ["random_urdfs", *(n for n in meshes if n not in MESH_LICENCES)] + [n for n in photos if "." in n]},
+            *own,
             {"source": "procedural", "licence": "generated (rice_engine)",
              "items": ["primitives", *sorted((set(OBJECT_TEXTURES) | set(SURFACE_TEXTURES)) - {"photo", "surface_photo"}),
                        "OpenCV Hershey fonts"]},
-            {"source": "scikit-image", "licence": SKIMAGE_LICENCE, "items": [n for n in photos if "." not in n]}]
+            *skimage_sources([n for n in photos if "." not in n])]
 
 
 @functools.lru_cache(maxsize=None)
@@ -799,7 +806,7 @@ def generate_default_scene(cfg: SynthConfig, index: int, out: Path) -> dict[str,
                     "table": {"height": 0.0, "size": list(scene.table_size)},
                     "lighting": scene.light,
                     "objects": objs,
-                    "assets": default_style_assets(),
+                    "assets": default_style_assets(cfg.split),
                 }
                 write_frame(sdir / f"view_{v}", Frame(rgb=rgb, depth=depth, intrinsics=intr), labels=labels,
                             extra_meta=extra)

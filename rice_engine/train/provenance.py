@@ -31,7 +31,9 @@ LICENCE_RULES: tuple[tuple[str, Optional[bool]], ...] = (
     (r"turbosquid", False),  # royalty-free use, but the models may not be passed on: kept out, conservatively
     (r"upstream .*terms apply", None),  # LIBERO's textures: the package is MIT, the images' own terms unknown
     (r"generated \(rice_engine\)", True), (r"\bzlib\b", True), (r"\bcc by 4\.0\b", True), (r"\bmit\b", True),
-    (r"public domain", True), (r"free font licence", True), (r"gpl-3\+ / cc-by-sa / cc0", True),
+    (r"public domain", True), (r"^free font licences?\b", True),
+    (r"gpl-3\+ / cc-by-sa / cc0", True), (r"\bcc0\b", True), (r"no known copyright restrictions", True),
+    (r"\bbsd-3-clause\b", True),
 )
 
 

@@ -248,7 +248,8 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         if cfg.init:
             add = {k: True for k in ("sgs_geo", "split_geo") if getattr(cfg, k)}
-            self.nets, self.init_meta = load_checkpoint(cfg.init, add=add or None)
+            self.nets, init_meta = load_checkpoint(cfg.init, add=add or None)
+            self.init_meta = init_meta or {}  # a start that states nothing: its licence is unknown, not free
         else:
             net = dict(cfg.net)
             for k in ("sgs_geo", "split_geo"):
