@@ -575,3 +575,22 @@ def test_fetch_robosuite_textures(tmp_path):
     man = json.loads((tmp_path / A.MANIFEST).read_text())
     assert len(man["textures"]) >= 25 and {t["category"] for t in man["textures"]} >= {"wood", "metal", "plaster"}
     assert not (tmp_path / "raw" / "robosuite").exists()
+
+
+def test_commercial_only_leaves_out_the_scans_and_textures_a_company_may_not_learn_from(tiny_cache, tmp_path):
+    pytest.importorskip("pybullet")
+    from rice_engine.data.scenes import run_synth
+    from rice_engine.data.synth import SynthConfig
+    from rice_engine.train.provenance import data_licences
+
+    full, free = A.AssetLibrary.load(tiny_cache), A.AssetLibrary.load(tiny_cache, commercial_only=True)
+    assert full.objects("train") and full.textures("train")  # the tiny cache: HOPE scans, LIBERO textures …
+    assert free.objects("train") == free.objects("test") == [] and free.textures("train") == []  # … none stays
+    with pytest.raises(ValueError, match="commercial_only"):
+        SynthConfig(commercial_only=True)  # the default style has no asset cache to filter
+    for only, want in ((False, False), (True, True)):
+        cfg = SynthConfig(style="realistic", assets=str(tiny_cache), seed=5, commercial_only=only, **REAL_SMALL)
+        run_synth(cfg, tmp_path / str(only), scenes=1, progress=False)
+        d = data_licences([tmp_path / str(only)])
+        assert d["commercial_use"] is want, d["sources"]
+        assert ("hope" in {r["source"] for r in d["sources"]}) is not only

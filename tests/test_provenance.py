@@ -8,7 +8,8 @@ import pytest
 
 from rice_engine.data import write_frame
 from rice_engine.data.assets.sources import ASSET_SETS, LIBERO_LICENCES
-from rice_engine.train.provenance import classify, combine, data_licences, weights_licence
+from rice_engine.licences import classify, combine
+from rice_engine.train.provenance import data_licences, weights_licence
 
 from scenes import box_scene
 

@@ -23,13 +23,14 @@ def _synth(args: argparse.Namespace) -> int:
         from ..data.assets import MANIFEST, default_cache
 
         extra = dict(style=args.style, assets=args.assets, sensors=tuple(args.sensor) if args.sensor else None,
-                     camouflage=args.camouflage)
+                     camouflage=args.camouflage, commercial_only=args.commercial_only)
         cache = Path(args.assets).expanduser() if args.assets else default_cache()
         if args.assets != "none" and not (cache / MANIFEST).is_file():
             print(f"note: no asset cache at {cache} (run `rice data assets`); using generated packaging, "
                   f"procedural surfaces and default-style objects only", file=sys.stderr)
-    elif args.assets or args.sensor or args.camouflage:
-        print("--assets, --sensor and --camouflage apply to --style realistic only", file=sys.stderr)
+    elif args.assets or args.sensor or args.camouflage or args.commercial_only:
+        print("--assets, --sensor, --camouflage and --commercial-only apply to --style realistic and shelf only",
+              file=sys.stderr)
         return 2
     try:
         cfg = SynthConfig(split=args.split, seed=args.seed, width=args.width, height=args.height, views=args.views,
@@ -110,6 +111,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--camouflage", type=float, default=0.0, metavar="SHARE",
                    help="realistic: share of objects textured like the table top under them, so that only depth "
                         "and shape tell them apart (default 0)")
+    s.add_argument("--commercial-only", action="store_true",
+                   help="realistic / shelf: only cached assets whose licence lets weights trained on them be used "
+                        "commercially (no HOPE scans, no TurboSquid models; GSO, robosuite, fonts, clip art, "
+                        "patterns stay); every frame's meta.json lists what it drew on")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_synth)
 

@@ -88,7 +88,7 @@ class InteractiveScene:
 
                 cfg = self.cfg
                 rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, SPLITS[cfg.split], self.index, 1]))
-                library = AssetLibrary.load(cfg.assets) if cfg.assets != "none" else None
+                library = AssetLibrary.load(cfg.assets, cfg.commercial_only) if cfg.assets != "none" else None
                 self._sensor = choose_sensor(rng, cfg.sensors)
                 self.intrinsics: Intrinsics = self._sensor.intrinsics(cfg.width, cfg.height, rng)
                 with _quiet_stdout():

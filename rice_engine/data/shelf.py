@@ -412,7 +412,7 @@ def generate_shelf_scene(cfg: Any, index: int, out: Path) -> dict[str, Any]:
     from .synth import GENERATOR_VERSION, SPLITS, _quiet_stdout, scene_dir
 
     rng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), SPLITS[cfg.split], int(index), 2]))
-    library = AssetLibrary.load(cfg.assets) if cfg.assets != "none" else None
+    library = AssetLibrary.load(cfg.assets, cfg.commercial_only) if cfg.assets != "none" else None
     sensor = choose_sensor(rng, cfg.sensors)
     intr = sensor.intrinsics(cfg.width, cfg.height, rng)
     sdir = scene_dir(out, index)

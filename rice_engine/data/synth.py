@@ -121,6 +121,9 @@ class SynthConfig:
     # realistic: share of objects textured with a crop of the table top's own texture (a brown box on a wooden
     # table, a white cup on a white cloth), so that only depth and shape tell them from the table; 0 draws nothing
     camouflage: float = 0.0
+    # realistic / shelf: draw only on cached assets whose licence lets the weights trained on them be used
+    # commercially (no HOPE scans, no TurboSquid models: rice_engine.licences.classify)
+    commercial_only: bool = False
 
     def __post_init__(self) -> None:
         if self.style not in STYLES:
@@ -135,14 +138,19 @@ class SynthConfig:
             raise ValueError(f"camouflage must be a share in [0, 1], got {self.camouflage}")
         if self.camouflage and self.style != "realistic":
             raise ValueError("camouflage applies to the realistic style only")
+        if self.commercial_only and self.style == "default":
+            raise ValueError("commercial_only applies to the realistic and shelf styles (the default style uses no asset cache)")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         if self.style == "default":  # the default style's synth_config.json stays as it was
-            for k in ("style", "assets", "sensors", "camouflage"):
+            for k in ("style", "assets", "sensors", "camouflage", "commercial_only"):
                 d.pop(k)
-        elif not self.camouflage:  # realistic splits made before the option keep their config
+            return d
+        if not self.camouflage:  # realistic splits made before the options keep their config
             d.pop("camouflage")
+        if not self.commercial_only:
+            d.pop("commercial_only")
         return d
 
 

@@ -11,39 +11,19 @@ checkpoint's ``meta["licence"]`` (see ``rice_engine.licences``):
 - otherwise (a frame without an asset record, a licence this table does not know, initial weights
   that state none) → ``None``: unknown, never a guess.
 
-The table follows issue #25 item 6: generated objects, GSO (CC BY), public-domain clip art, the
-free fonts and the texture packages may be learned from by weights a company ships.
+The table of licences (``rice_engine.licences.LICENCE_RULES``) follows issue #25 item 6: generated
+objects, GSO (CC BY), public-domain clip art, the free fonts and the texture packages may be learned
+from by weights a company ships.
 """
 
 from __future__ import annotations
 
 import collections
 import json
-import re
 from pathlib import Path
 from typing import Any, Iterable, Optional
 
-from ..licences import licence_of
-
-# (pattern in a licence string, commercial use of weights trained on it); the first match wins
-LICENCE_RULES: tuple[tuple[str, Optional[bool]], ...] = (
-    (r"\bnc\b|-nc-|non-?commercial", False),
-    (r"turbosquid", False),  # royalty-free use, but the models may not be passed on: kept out, conservatively
-    (r"upstream .*terms apply", None),  # LIBERO's textures: the package is MIT, the images' own terms unknown
-    (r"generated \(rice_engine\)", True), (r"\bzlib\b", True), (r"\bcc by 4\.0\b", True), (r"\bmit\b", True),
-    (r"public domain", True), (r"^free font licences?\b", True),
-    (r"gpl-3\+ / cc-by-sa / cc0", True), (r"\bcc0\b", True), (r"no known copyright restrictions", True),
-    (r"\bbsd-3-clause\b", True),
-)
-
-
-def classify(licence: str) -> Optional[bool]:
-    """Whether weights trained on an asset under ``licence`` may be used commercially (None: unknown)."""
-    low = licence.lower()
-    for pattern, use in LICENCE_RULES:
-        if re.search(pattern, low):
-            return use
-    return None
+from ..licences import classify, combine, licence_of
 
 
 def frame_metas(folders: Iterable[Path | str]) -> Iterable[dict[str, Any]]:
@@ -74,14 +54,6 @@ def data_licences(folders: Iterable[Path | str]) -> dict[str, Any]:
     sources = [{"source": s, "licence": lic, "frames": n, "commercial_use": classify(lic)}
                for (s, lic), n in seen.most_common()]
     return {"frames": frames, "sources": sources, "commercial_use": combine(r["commercial_use"] for r in sources)}
-
-
-def combine(uses: Iterable[Optional[bool]]) -> Optional[bool]:
-    """False if any is False, True if all are True (and there is at least one), else None."""
-    uses = list(uses)
-    if any(u is False for u in uses):
-        return False
-    return True if uses and all(u is True for u in uses) else None
 
 
 def weights_licence(data: dict[str, Any], init_meta: Optional[dict[str, Any]] = None,

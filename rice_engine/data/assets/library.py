@@ -14,6 +14,7 @@ import numpy as np
 from .splits import HELDOUT_FRACTION
 
 MANIFEST = "manifest.json"
+ASSET_KINDS = ("objects", "textures", "fonts", "clipart")  # the manifest's lists of entries (each with a licence)
 ASSETS_VERSION = 1
 DEFAULT_CACHE = Path("~/.cache/rice/assets")
 
@@ -31,13 +32,21 @@ class AssetLibrary:
     manifest: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
-    def load(cls, root: Optional[Path | str] = None) -> Optional["AssetLibrary"]:
-        """The library under ``root`` (default cache), or None if it has no manifest."""
+    def load(cls, root: Optional[Path | str] = None, commercial_only: bool = False) -> Optional["AssetLibrary"]:
+        """The library under ``root`` (default cache), or None if it has no manifest. ``commercial_only``:
+        only the entries whose licence lets weights trained on them be used commercially
+        (``rice_engine.licences.classify``; no HOPE scan, no TurboSquid model, nothing of unknown terms)."""
         root = Path(root).expanduser() if root else default_cache()
         p = root / MANIFEST
         if not p.is_file():
             return None
-        return cls(root, json.loads(p.read_text()))
+        manifest = json.loads(p.read_text())
+        if commercial_only:
+            from ...licences import classify
+
+            for kind in ASSET_KINDS:
+                manifest[kind] = [e for e in manifest.get(kind, []) if classify(str(e.get("licence", ""))) is True]
+        return cls(root, manifest)
 
     def _path(self, rel: str) -> str:
         return rel if os.path.isabs(rel) else str(self.root / rel)
