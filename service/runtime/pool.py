@@ -236,10 +236,7 @@ class WorkerPool:
 
     @property
     def model_version(self) -> str:
-        for w in self._workers.values():
-            if w.info.get("version"):
-                return w.info["version"]
-        return ""
+        return self._first_info("version", "")
 
     def _first_info(self, key: str, empty: Any = None) -> Any:
         """``key`` of the first worker that reported it at start-up (every worker loads the same weights)."""
