@@ -195,8 +195,8 @@ class FrameEncoder:
     def _run(self, items: Sequence[Item]) -> list[Entry]:
         """Encode items through the networks in fixed-size, zero-padded chunks."""
         out: list[Entry] = []
-        if self.cfg.split_geo and "evidence" not in self.__dict__ and any(it.need_split for it in items):
-            t = time.perf_counter()  # the frame's boundary map, once, outside the chunk timers
+        if self.cfg.split_geo and any(it.need_split for it in items):
+            t = time.perf_counter()  # the frame's boundary map (made once), outside the chunk timers
             _ = self.evidence
             self.add_time("evidence", time.perf_counter() - t)
         t = time.perf_counter()

@@ -55,10 +55,8 @@ def licence_of(meta: Optional[dict[str, Any]]) -> dict[str, Any]:
     if isinstance(lic, dict) and isinstance(lic.get("terms"), str):
         use = lic.get("commercial_use")
         return {"commercial_use": use if isinstance(use, bool) else None, "terms": lic["terms"]}
-    if isinstance(lic, str) and lic.strip():
-        low = lic.lower()
-        use = False if ("non-commercial" in low or "noncommercial" in low or "-nc" in low) else None
-        return {"commercial_use": use, "terms": lic.strip()}
+    if isinstance(lic, str) and lic.strip():  # the older free-text form: only a "no" is taken from it
+        return {"commercial_use": False if classify(lic) is False else None, "terms": lic.strip()}
     return dict(UNKNOWN)
 
 

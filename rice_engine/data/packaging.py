@@ -62,8 +62,7 @@ class LabelResources:
     @classmethod
     def default(cls) -> "LabelResources":
         """Installed system fonts and scikit-image's photos; no clip art (procedural logos instead)."""
-        fonts = sorted({f for g in SYSTEM_FONT_GLOBS for f in glob.glob(g, recursive=True)})
-        return cls(fonts=fonts, clipart=[], photos=list(SKIMAGE_PHOTOS))
+        return cls(fonts=list(system_fonts()), clipart=[], photos=list(SKIMAGE_PHOTOS))
 
     def provenance(self) -> list[dict]:
         """The sources labels may be printed from, grouped by licence (a frame's ``meta["assets"]`` form)."""
@@ -96,12 +95,18 @@ def skimage_sources(names: Sequence[str]) -> list[dict]:
 
 
 @functools.lru_cache(maxsize=1)
+def system_fonts() -> tuple[str, ...]:
+    """The machine's TTF/OTF font files (found once per process)."""
+    return tuple(sorted({f for g in SYSTEM_FONT_GLOBS for f in glob.glob(g, recursive=True)}))
+
+
+@functools.lru_cache(maxsize=1)
 def _font_packages() -> dict[str, str]:
     """Font file → the Debian package that installed it (empty without dpkg)."""
     import shutil
     import subprocess
 
-    fonts = sorted({f for g in SYSTEM_FONT_GLOBS for f in glob.glob(g, recursive=True)})
+    fonts = system_fonts()
     if not fonts or not shutil.which("dpkg-query"):
         return {}
     out = subprocess.run(["dpkg-query", "-S", *fonts], capture_output=True, text=True, timeout=60).stdout

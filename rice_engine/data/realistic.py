@@ -182,6 +182,7 @@ class RealisticScene:
     light: dict[str, Any]
     surfaces: dict[str, Any]
     distractors: list[dict[str, Any]] = field(default_factory=list)
+    labels: Optional["LabelResources"] = None  # what its printed labels were drawn from
 
 
 def label_resources(cfg: Any, library: Any) -> "LabelResources":
@@ -433,7 +434,7 @@ def build_realistic_scene(pb: Any, cfg: Any, rng: np.random.Generator, tmp: Path
     (tx, ty), surfaces, around = b.room_and_table()
     flat = b.flat_distractors(tx, ty)
     objects, centre = b.clutter(tx, ty)
-    return RealisticScene(objects, (tx, ty), centre, b.lighting(), surfaces, flat + around)
+    return RealisticScene(objects, (tx, ty), centre, b.lighting(), surfaces, flat + around, b.res)
 
 
 # --------------------------------------------------------------------------- cameras
@@ -515,14 +516,15 @@ def render_realistic_view(pb: Any, cfg: Any, scene: RealisticScene, sensor: Sens
                                          "holes": {k: round(v, 5) for k, v in holes.items()}, "rgb": effects}
 
 
-def scene_assets(scene: RealisticScene, labels: Optional["LabelResources"] = None) -> list[dict[str, Any]]:
-    """The distinct sources and licences a scene draws on (objects, surfaces, distractors, and what
-    printed labels may be drawn from: ``labels``, the builder's ``LabelResources``)."""
+def scene_assets(scene: RealisticScene) -> list[dict[str, Any]]:
+    """The distinct sources and licences a scene draws on (objects, surfaces, distractors, and what its
+    printed labels may be drawn from)."""
     seen: dict[tuple[str, str], dict[str, Any]] = {}
     items = [(o.source, o.licence, o.asset or o.name) for o in scene.objects]
     items += [(s["source"], s["licence"], s.get("texture", "")) for s in scene.surfaces.values()]
     items += [(d["source"], d["licence"], d.get("texture", d["kind"])) for d in scene.distractors]
-    items += [(e["source"], e["licence"], w) for e in (labels.provenance() if labels else []) for w in e["items"]]
+    items += [(e["source"], e["licence"], w) for e in (scene.labels.provenance() if scene.labels else [])
+              for w in e["items"]]
     for src, lic, what in items:
         e = seen.setdefault((src, lic), {"source": src, "licence": lic, "items": []})
         if what and what not in e["items"]:
@@ -551,7 +553,7 @@ def generate_realistic_scene(cfg: Any, index: int, out: Path) -> dict[str, Any]:
             with _quiet_stdout():
                 scene = build_realistic_scene(pb, cfg, rng, Path(tmp), library)
             az0 = float(rng.uniform(0, 2 * np.pi))
-            assets = scene_assets(scene, label_resources(cfg, library))
+            assets = scene_assets(scene)
             n_labels = []
             for v in range(cfg.views):
                 view, _, cam = robot_camera(pb, rng, scene, sensor, intr, cfg.width, cfg.height, v, cfg.views, az0)

@@ -35,15 +35,17 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Optional
 
 import cv2
 import numpy as np
 
 from ..types import Frame
 from .frame_format import write_frame
-from .realistic import (SceneObject, _Builder, _choose, _textured_box, choose_sensor, label_resources, pick_surface,
-                        scene_assets)
+from .realistic import SceneObject, _Builder, _choose, _textured_box, choose_sensor, pick_surface, scene_assets
+
+if TYPE_CHECKING:
+    from .packaging import LabelResources
 from .sensors import Sensor, _smooth_field, projection_matrix, sensor_depth, sensor_rgb
 
 STYLE_VERSION = 1
@@ -61,6 +63,7 @@ class ShelfScene:
     surfaces: dict[str, Any]
     distractors: list[dict[str, Any]]
     inner: tuple[float, float, float]  # (width, depth, height) of the space objects are in; floor at z = 0, front y = 0
+    labels: Optional["LabelResources"] = None  # what its printed labels were drawn from
 
 
 def _plastic(rng: np.random.Generator, s: int = 128) -> np.ndarray:
@@ -277,7 +280,7 @@ def build_shelf_scene(pb: Any, cfg: Any, rng: np.random.Generator, tmp: Path, li
         c = np.mean([pb.getBasePositionAndOrientation(o.body)[0] for o in objects], axis=0)
     else:
         c = np.array([space[0], space[1] + space[4] / 2, space[2] + 0.05])
-    return ShelfScene(objects, info, np.asarray(c, float), b.lighting(), surfaces, [], inner)
+    return ShelfScene(objects, info, np.asarray(c, float), b.lighting(), surfaces, [], inner, b.res)
 
 
 # --------------------------------------------------------------------------- camera
@@ -423,7 +426,7 @@ def generate_shelf_scene(cfg: Any, index: int, out: Path) -> dict[str, Any]:
         with tempfile.TemporaryDirectory(prefix="rice_shelf_") as tmp:
             with _quiet_stdout():
                 scene = build_shelf_scene(pb, cfg, rng, Path(tmp), library)
-            assets = scene_assets(scene, label_resources(cfg, library))  # type: ignore[arg-type]  (a RealisticScene's fields)
+            assets = scene_assets(scene)  # type: ignore[arg-type]  (a RealisticScene's fields)
             n_labels = []
             for v in range(cfg.views):
                 view, _, cam = shelf_camera(pb, rng, scene, sensor, intr, cfg.width, cfg.height, v, cfg.views)

@@ -26,9 +26,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ..data.frame_format import list_frames, read_frame
 from ..boundary_evidence import BoundaryEvidence
-from .provenance import data_licences, weights_licence
+from ..data.frame_format import list_frames, read_frame
 from ..encoding import Item, bg_item, crop_tensors, mask_item
 from ..graph import Mask, SegGraph
 from ..nets.config import NetConfig
@@ -39,6 +38,7 @@ from ..refiner import resolve_device
 from .examples import (SPLIT_PROFILES, candidate_tree, crop_labels, majority_label, masks_of, random_blob,
                        split_target)
 from .plot import plot_curves
+from .provenance import data_licences, weights_licence
 
 
 @dataclass
