@@ -421,6 +421,38 @@ def test_realistic_is_deterministic_and_held_out(realistic_run, tiny_cache, tmp_
                 assert o["asset"] in held
 
 
+def test_twins_and_two_tone_objects(realistic_run, tiny_cache, tmp_path):
+    """--twins 1 --two-tone 1: the first object gets colour edges of its own, every later one is an identical
+    copy of it put beside it (meta ``twin_of``); options at 0 leave the config as it was."""
+    import cv2
+
+    from rice_engine.data.scenes import run_synth
+    from rice_engine.data.synth import SynthConfig
+
+    _, plain_cfg, _ = realistic_run
+    assert not {"twins", "two_tone"} & set(plain_cfg.to_dict())
+    for bad in (dict(style="realistic", twins=1.5), dict(style="shelf", two_tone=-0.1), dict(twins=0.5)):
+        with pytest.raises(ValueError, match="twins|two_tone"):
+            SynthConfig(**bad)
+    cfg = SynthConfig(style="realistic", assets=str(tiny_cache), seed=4, twins=1.0, two_tone=1.0, **REAL_SMALL)
+    run_synth(cfg, tmp_path / "twins", scenes=1, progress=False)
+    saved = json.loads((tmp_path / "twins/synth_config.json").read_text())
+    assert saved["twins"] == 1.0 and saved["two_tone"] == 1.0
+    touching = 0
+    for f in sorted((tmp_path / "twins").glob("scene_*/view_*")):
+        meta = json.loads((f / "meta.json").read_text())
+        objs = meta["objects"]
+        assert objs and len({(o["name"], o["asset"], o["texture"]) for o in objs}) == 1, objs
+        assert objs[0]["texture"] in ("sticker", "two_tone:split", "two_tone:band")
+        twins = [o for o in objs if "twin_of" in o]
+        assert twins and all(o["twin_of"] is None or o["twin_of"] < o["object"] for o in twins)
+        labels = cv2.imread(str(f / "labels.png"), cv2.IMREAD_UNCHANGED).astype(np.int32)
+        for o in objs:
+            near = cv2.dilate((labels == o["label"]).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            touching += bool(((labels > 0) & (labels != o["label"]) & near).any())
+    assert touching >= 2  # identical copies end up against each other
+
+
 def test_camouflaged_objects_wear_the_table_texture(realistic_run, tiny_cache, tmp_path):
     from rice_engine.data.scenes import run_synth
     from rice_engine.data.synth import SynthConfig

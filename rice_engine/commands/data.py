@@ -23,13 +23,15 @@ def _synth(args: argparse.Namespace) -> int:
         from ..data.assets import MANIFEST, default_cache
 
         extra = dict(style=args.style, assets=args.assets, sensors=tuple(args.sensor) if args.sensor else None,
-                     camouflage=args.camouflage, commercial_only=args.commercial_only)
+                     camouflage=args.camouflage, twins=args.twins, two_tone=args.two_tone,
+                     commercial_only=args.commercial_only)
         cache = Path(args.assets).expanduser() if args.assets else default_cache()
         if args.assets != "none" and not (cache / MANIFEST).is_file():
             print(f"note: no asset cache at {cache} (run `rice data assets`); using generated packaging, "
                   f"procedural surfaces and default-style objects only", file=sys.stderr)
-    elif args.assets or args.sensor or args.camouflage or args.commercial_only:
-        print("--assets, --sensor, --camouflage and --commercial-only apply to --style realistic and shelf only",
+    elif args.assets or args.sensor or args.camouflage or args.twins or args.two_tone or args.commercial_only:
+        print("--assets, --sensor, --camouflage, --twins, --two-tone and --commercial-only apply to --style "
+              "realistic and shelf only",
               file=sys.stderr)
         return 2
     try:
@@ -111,6 +113,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--camouflage", type=float, default=0.0, metavar="SHARE",
                    help="realistic: share of objects textured like the table top under them, so that only depth "
                         "and shape tell them apart (default 0)")
+    s.add_argument("--twins", type=float, default=0.0, metavar="SHARE",
+                   help="realistic / shelf: share of objects that are an identical copy of the one made before them, "
+                        "put beside it (the same product twice: only geometry tells them apart; default 0)")
+    s.add_argument("--two-tone", type=float, default=0.0, metavar="SHARE",
+                   help="realistic / shelf: share of objects with strong colour edges of their own (two-tone "
+                        "default-style objects, stickers on scanned products and packages; default 0)")
     s.add_argument("--commercial-only", action="store_true",
                    help="realistic / shelf: only cached assets whose licence lets weights trained on them be used "
                         "commercially (no HOPE scans, no TurboSquid models; GSO, robosuite, fonts, clip art, "

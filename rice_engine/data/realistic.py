@@ -24,7 +24,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
 import cv2
 import numpy as np
@@ -172,6 +172,7 @@ class SceneObject:
     shiny: bool = False
     texture: Optional[str] = None
     far: bool = False  # placed away from the main clutter
+    twin_of: Optional[int] = None  # body of the object this one is an identical copy of (SynthConfig.twins)
 
 
 @dataclass
@@ -205,6 +206,11 @@ class _Builder:
         self.res = label_resources(cfg, library)
         self._n = 0
         self.table_top: Optional[SurfacePick] = None  # set by room_and_table (camouflage copies its texture)
+        # the last object made: how to make it again (twins) and its own texture image (stickers)
+        self._remake: Optional[Callable[[list[float], Any], tuple[int, SceneObject, float]]] = None
+        self._remake_texture: Optional[tuple[int, Optional[str]]] = None  # (texture id, SceneObject.texture)
+        self._last_body: Optional[int] = None
+        self._base_image: Optional[np.ndarray] = None
 
     def load_texture(self, img: np.ndarray) -> int:
         path = self.tmp / f"t{self._n:03d}.png"
@@ -293,12 +299,59 @@ class _Builder:
 
     # -- objects
     def make_object(self, pos: list[float], upright: bool) -> tuple[int, SceneObject, float]:
-        """(body, description, bounding radius) of one object drawn from the scene's sources; a share
-        ``cfg.camouflage`` of them then wears the table top's texture (see :meth:`camouflage`)."""
+        """(body, description, bounding radius) of one object drawn from the scene's sources.
+
+        A share ``cfg.twins`` of the objects are identical copies of the object made just before (the same
+        product twice, side by side: only geometry tells them apart). Of the others, a share
+        ``cfg.camouflage`` wears the table top's texture (see :meth:`camouflage`) and a share
+        ``cfg.two_tone`` gets strong colour edges of its own (see :meth:`mislead`). A share of 0 draws
+        nothing, so splits made before an option existed regenerate unchanged."""
+        cfg, rng = self.cfg, self.rng
+        twins, two_tone = float(getattr(cfg, "twins", 0.0)), float(getattr(cfg, "two_tone", 0.0))
+        if twins > 0 and self._remake is not None and rng.random() < twins:
+            return self._twin(upright, pos)
         body, obj, radius = self._make_object(pos, upright)
-        if self.cfg.camouflage > 0 and self.rng.random() < self.cfg.camouflage:  # no draw at 0: older splits regenerate unchanged
+        self._remake_texture = None
+        if cfg.camouflage > 0 and rng.random() < cfg.camouflage:
             self.camouflage(body, obj)
+        elif two_tone > 0 and rng.random() < two_tone:
+            self.mislead(body, obj)
+        self._last_body = body
         return body, obj, radius
+
+    def _orientation(self, upright: bool) -> Any:
+        rng = self.rng
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        if upright:
+            return self.pb.getQuaternionFromEuler([0.0, 0.0, yaw])
+        return self.pb.getQuaternionFromEuler(rng.uniform(-np.pi, np.pi, 3).tolist())
+
+    def _twin(self, upright: bool, pos: list[float]) -> tuple[int, SceneObject, float]:
+        """Another copy of the last object made (its mesh, size and texture), in an orientation of its own."""
+        assert self._remake is not None and self._last_body is not None
+        body, obj, radius = self._remake(pos, self._orientation(upright))
+        if self._remake_texture is not None:
+            tid, name = self._remake_texture
+            self.pb.changeVisualShape(body, -1, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1])
+            obj.texture = name
+        obj.twin_of = self._last_body
+        return body, obj, radius
+
+    def mislead(self, body: int, obj: SceneObject) -> None:
+        """Colour edges inside one object: a default-style object becomes two-tone (two contrasting looks
+        split by a line, or a band across it); a scanned product or a package gets stickers on its own
+        texture."""
+        from .lookalikes import add_sticker, two_tone_texture
+
+        if self._base_image is None:
+            img, how = two_tone_texture(self.rng, 256)
+            name = f"two_tone:{how}"
+        else:
+            img, name = add_sticker(self.rng, self._base_image), "sticker"
+        tid = self.load_texture(img)
+        self.pb.changeVisualShape(body, -1, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1])
+        obj.texture = name
+        self._remake_texture = (tid, name)
 
     def camouflage(self, body: int, obj: SceneObject) -> None:
         """Texture ``body`` with a random crop of the table top's image, slightly re-tinted: an object that
@@ -311,8 +364,10 @@ class _Builder:
         y, x = int(rng.integers(0, h - s + 1)), int(rng.integers(0, w - s + 1))
         crop = cv2.resize(np.ascontiguousarray(img[y:y + s, x:x + s]), (256, 256), interpolation=cv2.INTER_AREA)
         crop = np.clip(crop.astype(np.float32) * rng.uniform(0.9, 1.1, 3), 0, 255).astype(np.uint8)
-        self.pb.changeVisualShape(body, -1, textureUniqueId=self.load_texture(crop), rgbaColor=[1, 1, 1, 1])
+        tid = self.load_texture(crop)
+        self.pb.changeVisualShape(body, -1, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1])
         obj.texture = f"camouflage:{top.info['texture']}"
+        self._remake_texture = (tid, obj.texture)
 
     def _make_object(self, pos: list[float], upright: bool) -> tuple[int, SceneObject, float]:
         import pybullet as p
@@ -323,42 +378,57 @@ class _Builder:
         rng, pb = self.rng, self.pb
         weights = SOURCE_WEIGHTS if self.scanned else SOURCE_WEIGHTS_NO_ASSETS
         src = _choose(rng, weights)
-        yaw = float(rng.uniform(-np.pi, np.pi))
-        if upright:
-            orn = pb.getQuaternionFromEuler([0.0, 0.0, yaw])
-        else:
-            orn = pb.getQuaternionFromEuler(rng.uniform(-np.pi, np.pi, 3).tolist())
+        orn = self._orientation(upright)
         if src == "scanned":
             e = self.scanned[int(rng.integers(len(self.scanned)))]
             s = float(rng.uniform(0.9, 1.1))
-            vs = pb.createVisualShape(p.GEOM_MESH, fileName=e["mesh"], meshScale=[s, s, s])
-            cs = pb.createCollisionShape(p.GEOM_MESH, fileName=e["collision"], meshScale=[s, s, s])
             ext = np.asarray(e["extent_m"]) * s
             mass = float(np.clip(250.0 * np.prod(ext), 0.03, 1.5))
-            body = pb.createMultiBody(mass, cs, vs, basePosition=pos, baseOrientation=orn)
             shiny = any(w in e["name"] for w in SHINY_WORDS) and rng.random() < 0.7
-            obj = SceneObject(body, e["name"], "scanned", e["source"], e["licence"], e["id"], shiny)
-            return body, obj, float(np.linalg.norm(ext) / 2)
+
+            def scanned(at: list[float], q: Any) -> tuple[int, SceneObject, float]:
+                vs = pb.createVisualShape(p.GEOM_MESH, fileName=e["mesh"], meshScale=[s, s, s])
+                cs = pb.createCollisionShape(p.GEOM_MESH, fileName=e["collision"], meshScale=[s, s, s])
+                body = pb.createMultiBody(mass, cs, vs, basePosition=at, baseOrientation=q)
+                obj = SceneObject(body, e["name"], "scanned", e["source"], e["licence"], e["id"], shiny)
+                return body, obj, float(np.linalg.norm(ext) / 2)
+
+            self._remake, self._base_image = scanned, None
+            if float(getattr(self.cfg, "two_tone", 0.0)) > 0 and e.get("texture") and Path(e["texture"]).is_file():
+                self._base_image = cv2.cvtColor(cv2.imread(str(e["texture"]), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            return scanned(pos, orn)
         if src == "packaging":
             m = make_package(rng, res=self.res, tex_px=int(rng.choice([384, 512, 768])))
             v, idx, uv, n = m.soup()
-            vs = pb.createVisualShape(p.GEOM_MESH, vertices=v.tolist(), indices=idx.tolist(), uvs=uv.tolist(),
-                                      normals=n.tolist())
             hull = np.unique(np.round(m.vertices, 5), axis=0)
-            cs = pb.createCollisionShape(p.GEOM_MESH, vertices=hull.tolist())
             mass = float(np.clip(400.0 * m.volume(), 0.02, 1.5))
-            body = pb.createMultiBody(mass, cs, vs, basePosition=pos, baseOrientation=orn)
-            pb.changeVisualShape(body, -1, textureUniqueId=self.load_texture(m.texture))
-            obj = SceneObject(body, f"package_{m.kind}", f"packaging:{m.kind}", "procedural", PROCEDURAL_LICENCE,
-                              None, m.shiny, "label")
-            return body, obj, float(np.linalg.norm(m.extent) / 2)
+            tid = self.load_texture(m.texture)
+
+            def package(at: list[float], q: Any) -> tuple[int, SceneObject, float]:
+                vs = pb.createVisualShape(p.GEOM_MESH, vertices=v.tolist(), indices=idx.tolist(), uvs=uv.tolist(),
+                                          normals=n.tolist())
+                cs = pb.createCollisionShape(p.GEOM_MESH, vertices=hull.tolist())
+                body = pb.createMultiBody(mass, cs, vs, basePosition=at, baseOrientation=q)
+                pb.changeVisualShape(body, -1, textureUniqueId=tid)
+                obj = SceneObject(body, f"package_{m.kind}", f"packaging:{m.kind}", "procedural", PROCEDURAL_LICENCE,
+                                  None, m.shiny, "label")
+                return body, obj, float(np.linalg.norm(m.extent) / 2)
+
+            self._remake, self._base_image = package, m.texture
+            return package(pos, orn)
         spec = sample_object(rng, self.cfg)
         tid = self.load_texture(make_texture(rng, spec.texture, 256)) if spec.texture else -1
-        body, radius = create_body(pb, spec, pos, orn, tid)
+        shiny = bool(rng.random() < 0.1)
         src_name = "pybullet_data" if spec.mesh else "procedural"
-        obj = SceneObject(body, spec.name, spec.kind, src_name, "zlib (pybullet_data)" if spec.mesh else PROCEDURAL_LICENCE,
-                          None, bool(rng.random() < 0.1), spec.texture)
-        return body, obj, radius
+
+        def primitive(at: list[float], q: Any) -> tuple[int, SceneObject, float]:
+            body, radius = create_body(pb, spec, at, q, tid)
+            obj = SceneObject(body, spec.name, spec.kind, src_name,
+                              "zlib (pybullet_data)" if spec.mesh else PROCEDURAL_LICENCE, None, shiny, spec.texture)
+            return body, obj, radius
+
+        self._remake, self._base_image = primitive, None
+        return primitive(pos, orn)
 
     def clutter(self, tx: float, ty: float) -> tuple[list[SceneObject], np.ndarray]:
         from .synth import drop_fence
@@ -369,6 +439,7 @@ class _Builder:
         n = int(rng.integers(cfg.min_objects, cfg.max_objects + 1))
         n_far = int(rng.binomial(n, 0.15)) if n > 3 else 0  # objects spread over the rest of the table
         objects: list[SceneObject] = []
+        radii: dict[int, float] = {}
         top = 0.0
         upright_p = float(rng.uniform(0.4, 0.85))
         for k in range(n):
@@ -381,6 +452,14 @@ class _Builder:
                        cy + float(rng.uniform(-side / 2 + margin, side / 2 - margin)), 0.0]
             body, obj, radius = self.make_object(pos, bool(rng.random() < upright_p))
             obj.far = far
+            twin = next((o for o in objects if o.body == obj.twin_of), None)
+            if twin is not None:  # an identical copy goes right beside its original, touching or nearly
+                far = obj.far = twin.far
+                at = np.asarray(pb.getBasePositionAndOrientation(twin.body)[0][:2])
+                ang = float(rng.uniform(0, 2 * np.pi))
+                step = (radii.get(twin.body, radius) + radius) * float(rng.uniform(0.6, 0.9))
+                pos[:2] = (at + step * np.array([np.cos(ang), np.sin(ang)])).tolist()
+            radii[body] = radius
             aabb = pb.getAABB(body)
             pos[2] = (top if not far else 0.0) + (pos[2] - aabb[0][2]) + 0.005
             q = pb.getBasePositionAndOrientation(body)[1]
@@ -509,11 +588,21 @@ def render_realistic_view(pb: Any, cfg: Any, scene: RealisticScene, sensor: Sens
         lab = len(objects) + 1
         m = seg == o.body
         labels[m] = lab
-        objects.append({"label": lab, "object": i, "name": o.name, "kind": o.kind, "area": int(a), "texture": o.texture,
-                        "source": o.source, "licence": o.licence, "asset": o.asset, "shiny": o.shiny,
-                        "valid_depth": round(float((depth[m] > 0).mean()), 4)})
+        objects.append(object_meta(scene.objects, i, lab, int(a), float((depth[m] > 0).mean())))
     return rgb, depth, labels, objects, {"hole_strength": round(strength, 3),
                                          "holes": {k: round(v, 5) for k, v in holes.items()}, "rgb": effects}
+
+
+def object_meta(objects: list[SceneObject], i: int, label: int, area: int, valid_depth: float) -> dict[str, Any]:
+    """meta.json's entry for scene object ``i`` seen as ``label``; ``twin_of`` (the index of the object it is an
+    identical copy of) only for twins, so frames made before the option keep their meta."""
+    o = objects[i]
+    d = {"label": label, "object": i, "name": o.name, "kind": o.kind, "area": area, "texture": o.texture,
+         "source": o.source, "licence": o.licence, "asset": o.asset, "shiny": o.shiny,
+         "valid_depth": round(valid_depth, 4)}
+    if o.twin_of is not None:
+        d["twin_of"] = next((k for k, x in enumerate(objects) if x.body == o.twin_of), None)
+    return d
 
 
 def scene_assets(scene: RealisticScene) -> list[dict[str, Any]]:

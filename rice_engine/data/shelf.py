@@ -42,7 +42,8 @@ import numpy as np
 
 from ..types import Frame
 from .frame_format import write_frame
-from .realistic import SceneObject, _Builder, _choose, _textured_box, choose_sensor, pick_surface, scene_assets
+from .realistic import (SceneObject, _Builder, _choose, _textured_box, choose_sensor, object_meta, pick_surface,
+                        scene_assets)
 
 if TYPE_CHECKING:
     from .packaging import LabelResources
@@ -398,9 +399,7 @@ def render_shelf_view(pb: Any, cfg: Any, scene: ShelfScene, sensor: Sensor, intr
         lab = len(objects) + 1
         m = seg == o.body
         labels[m] = lab
-        objects.append({"label": lab, "object": i, "name": o.name, "kind": o.kind, "area": int(a), "texture": o.texture,
-                        "source": o.source, "licence": o.licence, "asset": o.asset, "shiny": o.shiny,
-                        "valid_depth": round(float((depth[m] > 0).mean()), 4)})
+        objects.append(object_meta(scene.objects, i, lab, int(a), float((depth[m] > 0).mean())))
     valid = float((depth > 0).mean())
     return rgb, depth, labels, objects, {"hole_strength": round(strength, 3), "valid_fraction": round(valid, 4),
                                          "holes": {k: round(v, 5) for k, v in holes.items()}, "rgb": effects}

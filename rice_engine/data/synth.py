@@ -121,6 +121,11 @@ class SynthConfig:
     # realistic: share of objects textured with a crop of the table top's own texture (a brown box on a wooden
     # table, a white cup on a white cloth), so that only depth and shape tell them from the table; 0 draws nothing
     camouflage: float = 0.0
+    # realistic / shelf: looks that mislead appearance (rice_engine.data.lookalikes): the share of objects that
+    # are an identical copy of the object made before them (same product, beside it), and the share that get
+    # colour edges of their own (two-tone default-style objects, stickers on scans and packages); 0 draws nothing
+    twins: float = 0.0
+    two_tone: float = 0.0
     # realistic / shelf: draw only on cached assets whose licence lets the weights trained on them be used
     # commercially (no HOPE scans, no TurboSquid models: rice_engine.licences.classify)
     commercial_only: bool = False
@@ -138,17 +143,24 @@ class SynthConfig:
             raise ValueError(f"camouflage must be a share in [0, 1], got {self.camouflage}")
         if self.camouflage and self.style != "realistic":
             raise ValueError("camouflage applies to the realistic style only")
+        for name in ("twins", "two_tone"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be a share in [0, 1], got {v}")
+            if v and self.style == "default":
+                raise ValueError(f"{name} applies to the realistic and shelf styles")
         if self.commercial_only and self.style == "default":
             raise ValueError("commercial_only applies to the realistic and shelf styles (the default style uses no asset cache)")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         if self.style == "default":  # the default style's synth_config.json stays as it was
-            for k in ("style", "assets", "sensors", "camouflage", "commercial_only"):
+            for k in ("style", "assets", "sensors", "camouflage", "twins", "two_tone", "commercial_only"):
                 d.pop(k)
             return d
-        if not self.camouflage:  # realistic splits made before the options keep their config
-            d.pop("camouflage")
+        for k in ("camouflage", "twins", "two_tone"):  # realistic splits made before the options keep their config
+            if not d[k]:
+                d.pop(k)
         if not self.commercial_only:
             d.pop("commercial_only")
         return d
