@@ -62,6 +62,19 @@ def test_each_fold_chooses_on_the_other_videos_and_reports_the_held_out_one():
     assert chosen["0001"] == "A" and chosen["0002"] == "A" and chosen["0000"] == "B"
 
 
+def test_when_every_preset_harms_the_truth_on_the_fit_videos_the_smallest_loss_wins():
+    """A and B both cost the truth more than the limit on the fit videos; B gains more elsewhere but
+    loses more truth: A is taken (the gain decided until 2026-12-24). Within the limit the gain decides."""
+    gains = {(p, v): g for p, g in (("A", 0.1), ("B", 0.5)) for v in ("0000", "0001", "0002")}
+    rs = records(gains, {("A", v): 0.03 for v in ("0000", "0001", "0002")} | {("B", v): 0.2 for v in ("0000", "0001", "0002")})
+    assert G.choose(rs, ["A", "B"]) == "A"
+    assert all(f["preset"] == "A" for f in G.lovo(rs, ["A", "B"])["folds"])
+    rs = records(gains, {("A", v): 0.005 for v in ("0000", "0001", "0002")} | {("B", v): 0.01 for v in ("0000", "0001", "0002")})
+    assert G.choose(rs, ["A", "B"]) == "B"  # both within 1 point: the larger gain
+    rs = records(gains, {("B", v): 0.03 for v in ("0000", "0001", "0002")})
+    assert G.choose(rs, ["A", "B"]) == "A"  # only A within the limit
+
+
 def test_a_preset_that_harms_the_truth_on_a_holdout_split_is_not_chosen():
     gains = {("A", v): 0.1 for v in ("0000", "0001", "0002")} | {("B", v): 0.5 for v in ("0000", "0001", "0002")}
     rs = records(gains, {})

@@ -185,16 +185,22 @@ def _select(records: Sequence[Record], **kw) -> list[Record]:
                                       else getattr(r, k) in v for k, v in kw.items())]
 
 
-def objective(records: Sequence[Record]) -> tuple[bool, float, float]:
+def objective(records: Sequence[Record]) -> tuple[bool, float, float, float]:
     """How a preset is ranked on fit frames: (the truth loses at most TRUTH_LOSS_LIMIT points with
-    either foreground, the mean relative gain of every non-truth method over both foregrounds,
-    −the truth's worst loss). Larger is better."""
+    either foreground; if it loses more, how much (the smaller loss first); the mean relative gain of every
+    non-truth method over both foregrounds; the truth's worst change). Larger is better.
+
+    A good segmentation stays good first: among presets that all cost the truth more than the limit, the
+    one that costs it least is taken, not the one that gains most elsewhere (until 2026-12-24 the gain
+    decided then, so a fold whose fit videos no preset kept within the limit took the one that split the
+    most true objects)."""
     truth = [gain(_select(records, method="truth", foreground=f), "truth") for f in FOREGROUNDS]
     truth = [t for t in truth if np.isfinite(t)] or [0.0]
     gains = [gain(_select(records, method=m, foreground=f), m) for m in METHODS if m != "truth"
              for f in FOREGROUNDS]
     gains = [g for g in gains if np.isfinite(g)]
-    return (min(truth) >= -TRUTH_LOSS_LIMIT, float(np.mean(gains)) if gains else 0.0, min(truth))
+    ok = min(truth) >= -TRUTH_LOSS_LIMIT
+    return (ok, 0.0 if ok else min(truth), float(np.mean(gains)) if gains else 0.0, min(truth))
 
 
 def truth_violations(p: str, holdout: Sequence[Record]) -> int:
