@@ -244,3 +244,14 @@ def test_rows_agree_with_frame_metrics(ycbv_root: Path, tmp_path: Path) -> None:
     want = frame_metrics(np.roll(lab, 6, axis=1), lab)
     assert {k: row[k] for k in METRIC_KEYS} == pytest.approx(want)
     assert 0.0 < row["boundary_Fn"] < 1.0
+
+
+def test_a_candidates_pictures_never_replace_the_documented_ones(tmp_path, capsys):
+    """Evaluating other weights writes no figure unless a folder is given (docs/ holds the shipped weights')."""
+    from rice_engine.commands.evaluate import figures_dir_for
+
+    assert figures_dir_for(None, None) == "docs"
+    assert figures_dir_for(str(tmp_path / "cand.pt"), None) is None
+    assert figures_dir_for(str(tmp_path / "cand.pt"), str(tmp_path)) == str(tmp_path)
+    rc = main(["eval", "--experiment", "figures", "--data", str(tmp_path), "--weights", str(tmp_path / "cand.pt")])
+    assert rc == 2 and "--figures-dir" in capsys.readouterr().err

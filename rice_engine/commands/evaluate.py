@@ -259,7 +259,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
     g.add_argument("--device", default="auto")
     g.add_argument("--md", type=Path, default=None, help="also write the tables as Markdown")
-    g.add_argument("--figures-dir", default="docs", help="where --experiment figures writes its pictures")
+    g.add_argument("--figures-dir", default=None,
+                   help="where --experiment figures / uncertainty write their pictures (default: docs/ for the "
+                        "shipped weights; with --weights none unless given, so a candidate's pictures never "
+                        "replace the documented ones)")
     g.add_argument("--foreground", choices=("estimate", "labels"), default="estimate",
                    help="the Add op's foreground: estimate = the engine's table-plane estimate (as with no "
                         "foreground given), labels = the labelled objects' region dilated by 7 px")
@@ -293,6 +296,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run)
 
 
+def figures_dir_for(weights: Optional[str], figures_dir: Optional[str]) -> Optional[str]:
+    """Where the experiments' pictures go: the caller's folder; else docs/ for the shipped weights and none for
+    any other checkpoint (evaluating a candidate must not overwrite the documented figures)."""
+    if figures_dir is not None:
+        return figures_dir
+    return "docs" if weights is None else None
+
+
 def _run_experiments(args: argparse.Namespace) -> int:
     from ..experiments import EXPERIMENTS, markdown, run_experiments
 
@@ -302,9 +313,14 @@ def _run_experiments(args: argparse.Namespace) -> int:
         print(f"rice eval: error: --experiment takes {','.join(EXPERIMENTS)} or all, and needs --data"
               + (f" (unknown: {bad})" if bad else ""), file=sys.stderr)
         return 2
+    figures_dir = figures_dir_for(args.weights, args.figures_dir)
+    if "figures" in names and figures_dir is None:
+        print("rice eval: error: --experiment figures with --weights needs --figures-dir (docs/ holds the shipped "
+              "weights' pictures)", file=sys.stderr)
+        return 2
     out = run_experiments(names, args.data, args.format, weights=args.weights,
                           methods=[m.strip() for m in args.methods.split(",") if m.strip()],
-                          seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=args.figures_dir,
+                          seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=figures_dir,
                           foreground=args.foreground, holdouts=[h for h in args.holdout.split(",") if h.strip()],
                           cache=args.cache, holdout_limit=args.holdout_limit, report_only=args.report_only, presets=[p.strip() for p in args.presets.split(",")] if args.presets else None,
                           params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
