@@ -438,7 +438,7 @@ def test_twins_and_two_tone_objects(realistic_run, tiny_cache, tmp_path):
     run_synth(cfg, tmp_path / "twins", scenes=1, progress=False)
     saved = json.loads((tmp_path / "twins/synth_config.json").read_text())
     assert saved["twins"] == 1.0 and saved["two_tone"] == 1.0
-    touching = 0
+    beside = 0
     for f in sorted((tmp_path / "twins").glob("scene_*/view_*")):
         meta = json.loads((f / "meta.json").read_text())
         objs = meta["objects"]
@@ -447,10 +447,34 @@ def test_twins_and_two_tone_objects(realistic_run, tiny_cache, tmp_path):
         twins = [o for o in objs if "twin_of" in o]
         assert twins and all(o["twin_of"] is None or o["twin_of"] < o["object"] for o in twins)
         labels = cv2.imread(str(f / "labels.png"), cv2.IMREAD_UNCHANGED).astype(np.int32)
-        for o in objs:
-            near = cv2.dilate((labels == o["label"]).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-            touching += bool(((labels > 0) & (labels != o["label"]) & near).any())
-    assert touching >= 2  # identical copies end up against each other
+        label_of = {o["object"]: o["label"] for o in objs}
+        for o in twins:
+            if o["twin_of"] in label_of:  # the copy and its original both in view: within 3 px of each other
+                near = cv2.dilate((labels == label_of[o["twin_of"]]).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+                beside += bool((near & (labels == o["label"])).any())
+    assert beside >= 1  # a copy lies against its original
+
+
+def test_shelf_twins_copy_objects_that_are_in_the_bin(tiny_cache, tmp_path):
+    """Shelf rows of identical products; an item that did not fit and was removed is never copied (PyBullet
+    reuses its id), so every copy names an earlier object of the scene or none."""
+    pytest.importorskip("pybullet")
+    from rice_engine.data.scenes import run_synth
+    from rice_engine.data.synth import SynthConfig
+
+    cfg = SynthConfig(style="shelf", assets=str(tiny_cache), seed=3, twins=0.8, **REAL_SMALL)
+    run_synth(cfg, tmp_path / "shelf", scenes=2, progress=False)
+    copies = 0
+    for f in sorted((tmp_path / "shelf").glob("scene_*/view_*")):
+        objs = {o["object"]: o for o in json.loads((f / "meta.json").read_text())["objects"]}
+        for o in objs.values():
+            if "twin_of" in o:
+                copies += 1
+                assert o["twin_of"] is None or o["twin_of"] < o["object"]
+                if o["twin_of"] in objs:
+                    orig = objs[o["twin_of"]]
+                    assert (orig["name"], orig["asset"], orig["texture"]) == (o["name"], o["asset"], o["texture"])
+    assert copies >= 2
 
 
 def test_camouflaged_objects_wear_the_table_texture(realistic_run, tiny_cache, tmp_path):

@@ -69,7 +69,7 @@ def test_when_every_preset_harms_the_truth_on_the_fit_videos_the_smallest_loss_w
     rs = records(gains, {("A", v): 0.03 for v in ("0000", "0001", "0002")} | {("B", v): 0.2 for v in ("0000", "0001", "0002")})
     assert G.choose(rs, ["A", "B"]) == "A"
     assert all(f["preset"] == "A" for f in G.lovo(rs, ["A", "B"])["folds"])
-    rs = records(gains, {("A", v): 0.005 for v in ("0000", "0001", "0002")} | {("B", v): 0.01 for v in ("0000", "0001", "0002")})
+    rs = records(gains, {("A", v): 0.005 for v in ("0000", "0001", "0002")} | {("B", v): 0.008 for v in ("0000", "0001", "0002")})
     assert G.choose(rs, ["A", "B"]) == "B"  # both within 1 point: the larger gain
     rs = records(gains, {("B", v): 0.03 for v in ("0000", "0001", "0002")})
     assert G.choose(rs, ["A", "B"]) == "A"  # only A within the limit

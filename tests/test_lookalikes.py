@@ -12,6 +12,7 @@ def _two_sides(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The pixels of the two looks: split the image by k-means (k = 2) on colour."""
     import cv2
 
+    cv2.setRNGSeed(0)  # k-means++ seeds from OpenCV's own random state
     px = img.reshape(-1, 3).astype(np.float32)
     _, lab, centres = cv2.kmeans(px, 2, None, (cv2.TERM_CRITERIA_MAX_ITER, 20, 0.1), 3, cv2.KMEANS_PP_CENTERS)
     return lab.ravel(), centres

@@ -314,10 +314,14 @@ def _run_experiments(args: argparse.Namespace) -> int:
               + (f" (unknown: {bad})" if bad else ""), file=sys.stderr)
         return 2
     figures_dir = figures_dir_for(args.weights, args.figures_dir)
-    if "figures" in names and figures_dir is None:
-        print("rice eval: error: --experiment figures with --weights needs --figures-dir (docs/ holds the shipped "
-              "weights' pictures)", file=sys.stderr)
-        return 2
+    if "figures" in names and not figures_dir:
+        if args.experiment != "all":
+            print("rice eval: error: --experiment figures with --weights needs --figures-dir (docs/ holds the "
+                  "shipped weights' pictures)", file=sys.stderr)
+            return 2
+        names = tuple(n for n in names if n != "figures")
+        print("note: --experiment all with --weights and no --figures-dir: the figures experiment is left out",
+              file=sys.stderr)
     out = run_experiments(names, args.data, args.format, weights=args.weights,
                           methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                           seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=figures_dir,

@@ -14,6 +14,8 @@ import numpy as np
 
 from .synth import OBJECT_TEXTURES, _hsv_colour, make_texture
 
+MAX_LOOK_PX = 512  # a sticker's look is made at most this large (since 2026-12-24 session 14's ltrain data)
+
 
 def _look(rng: np.random.Generator, s: int) -> np.ndarray:
     """float RGB s×s×3 in [0, 1]: a plain colour with faint noise, or one of the default style's textures."""
@@ -67,7 +69,11 @@ def add_sticker(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
         sw = int(np.clip(np.sqrt(area * aspect), 4, w - 2))
         y, x = int(rng.integers(0, h - sh)), int(rng.integers(0, w - sw))
         region = out[y:y + sh, x:x + sw].astype(np.float32) / 255.0
-        patch = _contrasting(rng, region, max(sh, sw))[:sh, :sw]
+        side = max(sh, sw)
+        if side <= MAX_LOOK_PX:
+            patch = _contrasting(rng, region, side)[:sh, :sw]
+        else:  # a scan's 2–4K atlas: make the look at MAX_LOOK_PX and stretch it (time, memory)
+            patch = cv2.resize(_contrasting(rng, region, MAX_LOOK_PX), (sw, sh), interpolation=cv2.INTER_LINEAR)
         mask = np.zeros((sh, sw), np.uint8)
         if rng.random() < 0.5:
             mask[:] = 1

@@ -319,6 +319,10 @@ class _Builder:
         self._last_body = body
         return body, obj, radius
 
+    def forget(self) -> None:
+        """The last object made was removed from the scene: nothing to make a copy of."""
+        self._remake = self._remake_texture = self._last_body = self._base_image = None
+
     def _orientation(self, upright: bool) -> Any:
         rng = self.rng
         yaw = float(rng.uniform(-np.pi, np.pi))
@@ -394,8 +398,9 @@ class _Builder:
                 return body, obj, float(np.linalg.norm(ext) / 2)
 
             self._remake, self._base_image = scanned, None
-            if float(getattr(self.cfg, "two_tone", 0.0)) > 0 and e.get("texture") and Path(e["texture"]).is_file():
-                self._base_image = cv2.cvtColor(cv2.imread(str(e["texture"]), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            if float(getattr(self.cfg, "two_tone", 0.0)) > 0 and e.get("texture"):  # stickers go on its texture
+                img = cv2.imread(str(e["texture"]), cv2.IMREAD_COLOR)  # None: unreadable, so two-tone instead
+                self._base_image = cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img is not None else None
             return scanned(pos, orn)
         if src == "packaging":
             m = make_package(rng, res=self.res, tex_px=int(rng.choice([384, 512, 768])))
@@ -601,7 +606,7 @@ def object_meta(objects: list[SceneObject], i: int, label: int, area: int, valid
          "source": o.source, "licence": o.licence, "asset": o.asset, "shiny": o.shiny,
          "valid_depth": round(valid_depth, 4)}
     if o.twin_of is not None:
-        d["twin_of"] = next((k for k, x in enumerate(objects) if x.body == o.twin_of), None)
+        d["twin_of"] = next((k for k, x in enumerate(objects) if x.body == o.twin_of and k != i), None)
     return d
 
 

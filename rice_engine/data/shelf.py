@@ -195,6 +195,7 @@ class _ShelfBuilder(_Builder):
             body, obj, _ = self.make_object([cx, y0 + d / 2, z0 + 2.0], upright)
             if not self._fit(body, room):
                 pb.removeBody(body)
+                self.forget()  # PyBullet reuses the id: no copy of an object that is not in the scene
                 continue
             pos, q = pb.getBasePositionAndOrientation(body)
             lo, hi = pb.getAABB(body)

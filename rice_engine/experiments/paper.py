@@ -247,6 +247,8 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
                     holdout_limit: Optional[int] = None, report_only: bool = False) -> dict[str, Any]:
     from ..refiner import Refiner
 
+    if "figures" in names and not figures_dir:  # before any work
+        raise ValueError("the figures experiment needs figures_dir (docs/ holds the shipped weights' pictures)")
     refiner = Refiner.load(weights, device=device)
     frames = load_frames(data, fmt, limit)
     if not frames:
@@ -286,7 +288,7 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
         out["ops"] = run_ops(refiner, frames, [m for m in methods if m != "classical"], seed_list[:2], params,
                              foreground)
     if "figures" in names:
-        out["figures"] = make_figures(refiner, frames, Path(figures_dir or "docs"), method=methods[-1])
+        out["figures"] = make_figures(refiner, frames, Path(figures_dir), method=methods[-1])
     if "generalisation" in names:  # its own methods and both foregrounds: --methods/--foreground do not apply
         from .generalisation import DEFAULT_PRESETS, PRESETS, run_generalisation
 
