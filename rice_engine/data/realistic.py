@@ -210,7 +210,7 @@ class _Builder:
         self._remake: Optional[Callable[[list[float], Any], tuple[int, SceneObject, float]]] = None
         self._remake_texture: Optional[tuple[int, Optional[str]]] = None  # (texture id, SceneObject.texture)
         self._last_body: Optional[int] = None
-        self._base_image: Optional[np.ndarray] = None
+        self._base_texture: Optional[np.ndarray | str] = None  # its texture image, or the file of a scan's
 
     def load_texture(self, img: np.ndarray) -> int:
         path = self.tmp / f"t{self._n:03d}.png"
@@ -307,21 +307,20 @@ class _Builder:
         ``cfg.two_tone`` gets strong colour edges of its own (see :meth:`mislead`). A share of 0 draws
         nothing, so splits made before an option existed regenerate unchanged."""
         cfg, rng = self.cfg, self.rng
-        twins, two_tone = float(getattr(cfg, "twins", 0.0)), float(getattr(cfg, "two_tone", 0.0))
-        if twins > 0 and self._remake is not None and rng.random() < twins:
+        if cfg.twins > 0 and self._remake is not None and rng.random() < cfg.twins:
             return self._twin(upright, pos)
         body, obj, radius = self._make_object(pos, upright)
         self._remake_texture = None
         if cfg.camouflage > 0 and rng.random() < cfg.camouflage:
             self.camouflage(body, obj)
-        elif two_tone > 0 and rng.random() < two_tone:
+        elif cfg.two_tone > 0 and rng.random() < cfg.two_tone:
             self.mislead(body, obj)
         self._last_body = body
         return body, obj, radius
 
     def forget(self) -> None:
         """The last object made was removed from the scene: nothing to make a copy of."""
-        self._remake = self._remake_texture = self._last_body = self._base_image = None
+        self._remake = self._remake_texture = self._last_body = self._base_texture = None
 
     def _orientation(self, upright: bool) -> Any:
         rng = self.rng
@@ -347,11 +346,15 @@ class _Builder:
         texture."""
         from .lookalikes import add_sticker, two_tone_texture
 
-        if self._base_image is None:
+        base = self._base_texture
+        if isinstance(base, str):  # a scan's texture file, read only now (None: unreadable, so two-tone instead)
+            bgr = cv2.imread(base, cv2.IMREAD_COLOR)
+            base = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if bgr is not None else None
+        if base is None:
             img, how = two_tone_texture(self.rng, 256)
             name = f"two_tone:{how}"
         else:
-            img, name = add_sticker(self.rng, self._base_image), "sticker"
+            img, name = add_sticker(self.rng, base), "sticker"
         tid = self.load_texture(img)
         self.pb.changeVisualShape(body, -1, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1])
         obj.texture = name
@@ -397,10 +400,7 @@ class _Builder:
                 obj = SceneObject(body, e["name"], "scanned", e["source"], e["licence"], e["id"], shiny)
                 return body, obj, float(np.linalg.norm(ext) / 2)
 
-            self._remake, self._base_image = scanned, None
-            if float(getattr(self.cfg, "two_tone", 0.0)) > 0 and e.get("texture"):  # stickers go on its texture
-                img = cv2.imread(str(e["texture"]), cv2.IMREAD_COLOR)  # None: unreadable, so two-tone instead
-                self._base_image = cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img is not None else None
+            self._remake, self._base_texture = scanned, str(e["texture"]) if e.get("texture") else None
             return scanned(pos, orn)
         if src == "packaging":
             m = make_package(rng, res=self.res, tex_px=int(rng.choice([384, 512, 768])))
@@ -419,7 +419,7 @@ class _Builder:
                                   None, m.shiny, "label")
                 return body, obj, float(np.linalg.norm(m.extent) / 2)
 
-            self._remake, self._base_image = package, m.texture
+            self._remake, self._base_texture = package, m.texture
             return package(pos, orn)
         spec = sample_object(rng, self.cfg)
         tid = self.load_texture(make_texture(rng, spec.texture, 256)) if spec.texture else -1
@@ -432,7 +432,7 @@ class _Builder:
                               "zlib (pybullet_data)" if spec.mesh else PROCEDURAL_LICENCE, None, shiny, spec.texture)
             return body, obj, radius
 
-        self._remake, self._base_image = primitive, None
+        self._remake, self._base_texture = primitive, None
         return primitive(pos, orn)
 
     def clutter(self, tx: float, ty: float) -> tuple[list[SceneObject], np.ndarray]:

@@ -44,10 +44,10 @@ from ..types import Frame
 from .frame_format import write_frame
 from .realistic import (SceneObject, _Builder, _choose, _textured_box, choose_sensor, object_meta, pick_surface,
                         scene_assets)
+from .sensors import Sensor, _smooth_field, projection_matrix, sensor_depth, sensor_rgb
 
 if TYPE_CHECKING:
     from .packaging import LabelResources
-from .sensors import Sensor, _smooth_field, projection_matrix, sensor_depth, sensor_rgb
 
 STYLE_VERSION = 1
 CONTAINERS = {"bin": 0.5, "open": 0.2, "tote": 0.3}
