@@ -10,7 +10,8 @@ and summarises it per mask (a node) and per touching pair (an edge):
   and a fold have none) and a
   concave normal crease (the angle between the normals 3 px before and after
   a pixel, along rows and columns, where the surface folds inwards as it does where one object
-  meets another or the table; a box's own convex edges do not count);
+  meets another or the table; a box's own convex edges do not count; the normals are those of
+  the 5×5 box-smoothed points, ``geometry.smoothed_normals``, as in ``initial``);
 - ``node_features``: how much of that evidence runs *inside* a mask (a merge of two objects holds
   their boundary), how well its outline follows it, and how much of the mask has depth;
 - ``pair_features``: how much evidence lies along the boundary two masks share, and the depth gap
@@ -29,6 +30,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .geometry import smoothed_normals
 from .graph import Mask, crop_image
 
 NODE_DIM = 4
@@ -79,19 +81,9 @@ def boundary_map(xyz: np.ndarray, valid: Optional[np.ndarray] = None) -> np.ndar
         np.maximum(tgt[1:], sc, out=tgt[1:])
         np.maximum(tgt[:-1], sc, out=tgt[:-1])
 
-    # normals of the box-smoothed points (invalid points do not blur in), cross product of Sobel derivatives
-    wt = valid.astype(np.float32)
-    support = cv2.blur(wt, (SMOOTH_PX, SMOOTH_PX), borderType=cv2.BORDER_REPLICATE)
-    inv = 1.0 / np.maximum(support, np.float32(1e-6))
-    pts = [cv2.blur(np.where(valid, xyz[..., c], 0).astype(np.float32), (SMOOTH_PX, SMOOTH_PX),
-                    borderType=cv2.BORDER_REPLICATE) * inv for c in range(3)]
-    du = [cv2.Sobel(p, cv2.CV_32F, 1, 0, ksize=3) for p in pts]
-    dv = [cv2.Sobel(p, cv2.CV_32F, 0, 1, ksize=3) for p in pts]
-    n = [du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2], du[0] * dv[1] - du[1] * dv[0]]
-    norm = np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
-    ok = valid & (norm > 1e-12) & (support > 0.5)
-    sign = np.where(n[0] * pts[0] + n[1] * pts[1] + n[2] * pts[2] > 0, -1.0, 1.0).astype(np.float32)
-    n = [c * sign / np.maximum(norm, np.float32(1e-12)) for c in n]
+    # normals of the box-smoothed points (invalid points do not blur in), OpenCV's default (reflected)
+    # Sobel border as this map always had
+    pts, n, ok = smoothed_normals(xyz, valid, SMOOTH_PX, sobel_border=cv2.BORDER_REFLECT_101)
     crease = np.zeros((h, w), np.float32)
     cos_free, cos_full = np.cos(np.deg2rad(CREASE_FREE_DEG)), np.cos(np.deg2rad(CREASE_FULL_DEG))
     r = CREASE_OFFSET

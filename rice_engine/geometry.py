@@ -1,7 +1,8 @@
 """Scene geometry: depth → organized point cloud, the supporting table plane, foreground.
 
 Camera frame as everywhere in the project: x right, y down, z forward, metres.
-All functions are vectorised numpy (OpenCV for hulls and connected components).
+All functions are vectorised numpy (OpenCV for hulls, connected components and the
+box and Sobel filters of the surface normals).
 
 The foreground mask is what the Add operation of RICE (paper §3.3) uses as F
 when a client sends none: points that stand above the table plane and lie
@@ -25,6 +26,7 @@ __all__ = [
     "fit_table_plane",
     "foreground_mask",
     "intrinsics_from_xyz",
+    "smoothed_normals",
 ]
 
 
@@ -71,6 +73,37 @@ def _usable(xyz: np.ndarray, valid: Optional[np.ndarray]) -> np.ndarray:
             raise InputError("valid", f"expected a mask of shape {ok.shape}, got {valid.shape}")
         ok &= valid.astype(bool)
     return ok
+
+
+# --------------------------------------------------------------------------- surface normals
+def smoothed_normals(xyz: np.ndarray, weight: np.ndarray, smooth_px: int, *,
+                     sobel_border: int = cv2.BORDER_REPLICATE) -> tuple[list, list, np.ndarray]:
+    """(points [X, Y, Z], unit normals [nx, ny, nz] towards the camera, bool ok), each plane float32 h×w.
+
+    ``xyz``: h×w×3 organized cloud (metres). The points are a normalized ``smooth_px``×``smooth_px``
+    box average (border replicated) over the pixels where ``weight`` (bool h×w) holds, so invalid
+    depth (whatever it holds there, NaN included) and other excluded pixels do not blur into
+    surfaces. Normals: the cross product of the 3×3 Sobel derivatives of the smoothed points along
+    columns and rows (``sobel_border``: OpenCV's border mode of the Sobel filters), unit length and
+    oriented towards the camera (n·p < 0). ``ok``: where ``weight`` holds, the normal is defined
+    (non-zero cross product) and at least half the box was weighted. ``initial`` uses the replicated
+    Sobel border, ``boundary_evidence`` OpenCV's default (reflected), each as before they shared this.
+    """
+    xyz = np.asarray(xyz, dtype=np.float32)
+    k = max(int(smooth_px), 1)
+    wt = weight.astype(np.float32)
+    support = cv2.blur(wt, (k, k), borderType=cv2.BORDER_REPLICATE)
+    inv = 1.0 / np.maximum(support, np.float32(1e-6))
+    pts = [cv2.blur(np.where(weight, xyz[..., c], np.float32(0)), (k, k), borderType=cv2.BORDER_REPLICATE) * inv
+           for c in range(3)]
+    du = [cv2.Sobel(p, cv2.CV_32F, 1, 0, ksize=3, borderType=sobel_border) for p in pts]
+    dv = [cv2.Sobel(p, cv2.CV_32F, 0, 1, ksize=3, borderType=sobel_border) for p in pts]
+    n = [du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2], du[0] * dv[1] - du[1] * dv[0]]
+    norm = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    ok = weight & (norm > 1e-12) & (support >= 0.5)
+    sign = np.where(n[0] * pts[0] + n[1] * pts[1] + n[2] * pts[2] > 0, -1.0, 1.0).astype(np.float32)
+    length = np.maximum(norm, np.float32(1e-12))
+    return pts, [c * sign / length for c in n], ok
 
 
 # --------------------------------------------------------------------------- plane

@@ -110,7 +110,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from .geometry import Plane, fit_table_plane, foreground_mask, valid_mask
+from .geometry import Plane, fit_table_plane, foreground_mask, smoothed_normals, valid_mask
 from .viz import overlay  # noqa: F401  (re-exported: initial.overlay; `rice segment --viz` is commands/segment.py)
 from .types import Frame, InputError, relabel_sequential
 
@@ -387,29 +387,6 @@ def _lab(rgb: np.ndarray, smooth_px: int) -> list:
     return [cv2.blur(np.ascontiguousarray(img[..., c]), (k, k), borderType=cv2.BORDER_REPLICATE) for c in range(3)]
 
 
-def _normals(xyz: np.ndarray, weight: np.ndarray, smooth_px: int) -> tuple[list, list, np.ndarray]:
-    """(points [X, Y, Z], unit normals [nx, ny, nz] towards the camera, bool ok), each plane float32 h×w.
-
-    ``xyz``: float32 h×w×3. The points are a normalized box average over the pixels
-    where ``weight`` (bool h×w) holds, so invalid depth and the pixels at depth edges
-    do not blur into surfaces. Normals: cross product of the Sobel derivatives.
-    """
-    k = max(int(smooth_px), 1)
-    wt = weight.astype(np.float32)
-    support = cv2.blur(wt, (k, k), borderType=cv2.BORDER_REPLICATE)
-    inv = 1.0 / np.maximum(support, np.float32(1e-6))
-    pts = [cv2.blur(xyz[..., c] * wt, (k, k), borderType=cv2.BORDER_REPLICATE) * inv for c in range(3)]
-    du = [cv2.Sobel(p, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE) for p in pts]
-    dv = [cv2.Sobel(p, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE) for p in pts]
-    n = [du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2], du[0] * dv[1] - du[1] * dv[0]]
-    norm = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-    ok = weight & (norm > 1e-12) & (support >= 0.5)
-    # unit length, oriented towards the camera (n·p < 0)
-    scale = np.where(n[0] * pts[0] + n[1] * pts[1] + n[2] * pts[2] > 0, -1.0, 1.0).astype(np.float32)
-    scale /= np.maximum(norm, np.float32(1e-12))
-    return pts, [c * scale for c in n], ok
-
-
 def _crease_edges(pts: list, n: list, ok: np.ndarray, offset: int, angle_deg: float,
                   lab: Optional[list] = None, colour_angle_deg: float = 0.0) -> np.ndarray:
     """bool h×w: pixels between two samples ``offset`` px before and after them (along rows, then
@@ -596,7 +573,7 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
     if foreground is None:  # step 1b: no object is on or behind a wall (a shelf bin's, a tote's)
         xyz_s = np.ascontiguousarray(xyz[::WALL_STEP, ::WALL_STEP])  # planes are found on a subsampled cloud
         valid_s = valid[::WALL_STEP, ::WALL_STEP]
-        _, nrm, ok = _normals(xyz_s, valid_s, 3)
+        _, nrm, ok = smoothed_normals(xyz_s, valid_s, 3)
         walls = _walls(xyz_s, valid_s, plane, seed, (nrm, ok))
         n_valid = int(valid_s.sum())
         shelf = bool(walls) and (plane is None or fg[::WALL_STEP, ::WALL_STEP].sum() < SUPPORT_MIN_FOREGROUND * n_valid
@@ -627,7 +604,7 @@ def segment(frame: Frame, *, foreground: Optional[np.ndarray] = None, min_size: 
     # Depth edges, widened by a pixel so that no normal below is computed across one.
     edges = cv2.dilate(_depth_edges(np.ascontiguousarray(xyz_f[..., 2]), depth_jump).astype(np.uint8),
                        np.ones((3, 3), np.uint8)) > 0
-    pts, nrm, ok = _normals(xyz_c, valid_c & ~edges, smooth_px)
+    pts, nrm, ok = smoothed_normals(xyz_c, valid_c & ~edges, smooth_px)
     lab = _lab(frame.rgb[win], smooth_px) if colour_angle_deg > 0 else None
     boundary = edges | _crease_edges(pts, nrm, ok, crease_offset, normal_angle_deg, lab, colour_angle_deg)
 
