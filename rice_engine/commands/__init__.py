@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import sys
+from typing import TextIO
 
 ENGINE_COMMANDS = [
     "rice_engine.commands.evaluate",  # rice eval
@@ -39,7 +42,21 @@ def build_parser(extra_modules: list[str] = ()) -> argparse.ArgumentParser:
     return parser
 
 
+LOGGED_PROGRESS_S = "30"  # seconds between progress-bar updates when stderr is a file or a pipe
+
+
+def quiet_progress_when_logged(stream: TextIO) -> None:
+    """Progress bars redraw up to ten times a second; on a terminal that is one line, in a log file
+    (``nohup rice train … > log``) it is megabytes of carriage returns. When ``stream`` is not a
+    terminal, every bar updates at most every ``LOGGED_PROGRESS_S`` seconds (tqdm reads
+    ``TQDM_MININTERVAL``; a value the caller set is kept)."""
+    isatty = getattr(stream, "isatty", None)
+    if not (isatty and isatty()):
+        os.environ.setdefault("TQDM_MININTERVAL", LOGGED_PROGRESS_S)
+
+
 def main(argv: list[str] | None = None, extra_modules: list[str] = ()) -> int:
+    quiet_progress_when_logged(sys.stderr)
     parser = build_parser(extra_modules)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
