@@ -341,14 +341,25 @@ def overlap_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     return _overlap(mt)
 
 
-def graph_score_target(pred: np.ndarray, gt: np.ndarray) -> float:
-    """SGS-Net regression target 0.8·overlap_F + 0.2·F@.75 of a candidate segmentation.
+SCORE_TARGETS = ("paper", "objects")
 
+
+def graph_score_target(pred: np.ndarray, gt: np.ndarray, kind: str = "paper") -> float:
+    """SGS-Net regression target of a candidate segmentation.
+
+    ``kind``: ``"paper"`` = 0.8·overlap_F + 0.2·F@.75 (the paper's, section 3.4); ``"objects"`` =
+    0.5·overlap_Fn + 0.5·Fn@.75, the object-normalised measures RICE is judged by: pixel-pooled F
+    barely moves when one of several objects is cut in two, merged with a neighbour or joined by
+    a false positive (each counts by its pixels), while the normalised ones count objects.
     ``pred``, ``gt``: integer H×W label images. About a few milliseconds at 640×480
     (one contingency table by ``np.bincount``, no boundary maps).
     """
     o = overlap_metrics(pred, gt)
-    return 0.8 * o["overlap_F"] + 0.2 * o["F@.75"]
+    if kind == "paper":
+        return 0.8 * o["overlap_F"] + 0.2 * o["F@.75"]
+    if kind == "objects":
+        return 0.5 * o["overlap_Fn"] + 0.5 * o["Fn@.75"]
+    raise ValueError(f"unknown score target {kind!r}; one of {', '.join(SCORE_TARGETS)}")
 
 
 def dataset_metrics(pairs: Iterable[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:

@@ -59,6 +59,11 @@ def test_candidate_tree_links_children_to_parents_with_every_op():
         assert 0 <= p < c
     # rooted in the truth, every child of the root is worse than it
     assert all(tree.targets[c] < tree.targets[0] for c, p, _ in pairs if p == 0)
+    # the same draws with the object-normalised target: the same graphs, each scored by it
+    objects = candidate_tree(root, gt, np.random.default_rng(0), max_graphs=24, min_size=50, target="objects")
+    assert [g.keyset for g in objects.graphs] == [g.keyset for g in tree.graphs]
+    assert np.allclose(objects.targets, [graph_score_target(g.labels, gt, "objects") for g in objects.graphs])
+    assert not np.allclose(objects.targets, tree.targets)
 
 
 def test_parent_child_loss_is_balanced_by_op_and_sign():

@@ -92,8 +92,26 @@ def test_split_one_object() -> None:
         "boundary_Pn": 2 / 3, "boundary_Rn": 5 / 6, "boundary_Fn": .6,
         "F@.75": .5, "Fn@.75": 1 / 3,
     })
-    # SGS-Net target: .8·.75 + .2·.5
+    # SGS-Net target: .8·.75 + .2·.5; the object-normalised one .5·5/9 + .5·1/3
     assert graph_score_target(pred, GT) == pytest.approx(0.7)
+    assert graph_score_target(pred, GT, "objects") == pytest.approx(4 / 9)
+    with pytest.raises(ValueError, match="unknown score target"):
+        graph_score_target(pred, GT, "f1")
+
+
+def test_objects_target_counts_a_cut_object_where_pooled_f_barely_moves() -> None:
+    """One of six equal objects cut in two: the paper's target keeps most of its score (pixels are
+    nearly all matched), the object-normalised one loses a sixth or more (issue #25's judge target)."""
+    gt = np.zeros((40, 60), np.uint16)
+    for k in range(6):
+        r, c = divmod(k, 3)
+        gt[2 + 19 * r:18 + 19 * r, 2 + 19 * c:18 + 19 * c] = k + 1
+    cut = gt.copy()
+    cut[2:18, 10:18][gt[2:18, 10:18] == 1] = 7
+    paper = 1 - graph_score_target(cut, gt)
+    objects = 1 - graph_score_target(cut, gt, "objects")
+    assert paper < 0.1 and objects > 1 / 6
+    assert graph_score_target(gt, gt, "objects") == 1.0
 
 
 def test_miss_one_object() -> None:

@@ -134,6 +134,8 @@ def test_stage2_trees_rooted_in_the_classical_segmenter(tiny_dataset, tmp_path, 
     from rice_engine import initial
     from rice_engine.train.trainer import TrainConfig, Trainer
 
+    with pytest.raises(ValueError, match="score_target"):
+        Trainer(TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "bad"), score_target="f1"))
     with pytest.raises(ValueError, match="sum to at most 1"):
         Trainer(TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "bad"), gt_root_share=0.5,
                             classical_root_share=0.6))

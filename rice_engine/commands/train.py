@@ -45,6 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="SplitNet also sees the crop of the geometric boundary map (depth steps, concave creases), "
                         "so its proposals and the merge scores follow the surfaces; with --init, its new head starts "
                         "at zero (SplitNet predicts as before)")
+    p.add_argument("--score-target", choices=("paper", "objects"), default="paper",
+                   help="stage 2: SGS-Net's regression target: paper = 0.8·F + 0.2·F@.75 (pixel-pooled F), objects = "
+                        "0.5·Fn + 0.5·Fn@.75 (object-normalised: a cut, a merge or a false positive counts per object)")
     p.add_argument("--max-graphs", type=int, default=32, help="stage 2: candidate graphs per frame")
     p.add_argument("--ship", default=None, help="copy the final weights here (e.g. rice_engine/weights/rice_v1.pt)")
     p.set_defaults(func=run)
@@ -60,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
                       delete_only=args.delete_only, pair_weight=args.pair_weight,
                       gt_root_share=args.gt_root_share, classical_root_share=args.classical_root_share,
                       streams_off=None if args.streams_off is None else tuple(x for x in args.streams_off.split(',') if x.strip()), max_graphs=args.max_graphs,
-                      sgs_geo=args.sgs_geo, split_geo=args.split_geo)
+                      sgs_geo=args.sgs_geo, split_geo=args.split_geo, score_target=args.score_target)
     stages = tuple(int(s) for s in args.stages.split(",") if s.strip())
     final = Trainer(cfg).run(stages)
     print(f"weights: {final}")

@@ -182,7 +182,8 @@ class RandomOps:
 @dataclass
 class CandidateTree:
     """SGS-Net's training graphs for one frame: each graph's parent (−1 for the roots), the
-    operation that made it and its target 0.8·F + 0.2·F@.75 (the regression target)."""
+    operation that made it and its regression target (``graph_score_target``; the paper's
+    0.8·F + 0.2·F@.75 unless the trainer asks for another)."""
 
     graphs: list[SegGraph]
     parents: list[int]
@@ -198,7 +199,8 @@ Proposer = Callable[[SegGraph, str], list[SegGraph]]
 
 
 def candidate_tree(root: SegGraph, gt: np.ndarray, rng: np.random.Generator, *, propose: Optional[Proposer] = None,
-                   max_graphs: int = 32, min_size: int = 250, expand: int = 3) -> CandidateTree:
+                   max_graphs: int = 32, min_size: int = 250, expand: int = 3,
+                   target: str = "paper") -> CandidateTree:
     """Root, its children and some grandchildren, each a single operation away from its parent.
 
     Children come from three sources, for every operation type: the SO-Nets' own proposals
@@ -207,7 +209,8 @@ def candidate_tree(root: SegGraph, gt: np.ndarray, rng: np.random.Generator, *, 
     (``rice_engine.data.mistakes``: a line cut through the centroid, a merge of touching
     objects, a deletion, a false-positive blob). ``expand`` children are expanded once more
     (the SO-Nets propose for the root and the first of them only: they are the costly part).
-    The ground-truth graph is added last (parent −1) unless it is already there.
+    The ground-truth graph is added last (parent −1) unless it is already there. ``target``: the
+    kind of ``graph_score_target``.
     """
     from ..data.mistakes import KINDS, one_mistake
 
@@ -251,7 +254,7 @@ def candidate_tree(root: SegGraph, gt: np.ndarray, rng: np.random.Generator, *, 
         graphs.append(gt_graph)
         parents.append(-1)
         kinds.append("gt")
-    targets = np.array([graph_score_target(g.labels, gt) for g in graphs], dtype=np.float32)
+    targets = np.array([graph_score_target(g.labels, gt, target) for g in graphs], dtype=np.float32)
     return CandidateTree(graphs, parents, kinds, targets)
 
 

@@ -34,6 +34,7 @@ from ..nets.config import NetConfig
 from ..nets.model import RiceNets, load_checkpoint, save_checkpoint
 from ..nets.node_encoder import pooled
 from ..nets.sgsnet import geo_inputs
+from ..metrics import SCORE_TARGETS
 from ..refiner import resolve_device
 from .examples import (SPLIT_PROFILES, candidate_tree, crop_labels, majority_label, masks_of, random_blob,
                        split_target)
@@ -71,6 +72,9 @@ class TrainConfig:
     # SplitNet pixel loss: "balanced" (paper: BCE weighted by inverse class frequency) or "plain"
     # (mean BCE, as the reference code); see docs/method.md for the measured comparison.
     split_loss: str = "balanced"
+    # SGS-Net's regression target: "paper" (0.8·F + 0.2·F@.75) or "objects" (0.5·Fn + 0.5·Fn@.75;
+    # metrics.graph_score_target)
+    score_target: str = "paper"
     split_only: bool = False  # stage 1 updates only the SplitNet decoder (streams, DeleteNet, SGS-Net kept)
     delete_only: bool = False  # stage 1 updates only DeleteNet (its stream heads + MLP; streams, SplitNet, SGS-Net kept)
     net: dict[str, Any] = field(default_factory=dict)
@@ -239,6 +243,8 @@ class Trainer:
                              "and sum to at most 1 (the rest of the trees are rooted in simulated initials)")
         if cfg.split_only and cfg.delete_only:
             raise ValueError("split_only and delete_only exclude each other (neither: stage 1 trains both)")
+        if cfg.score_target not in SCORE_TARGETS:
+            raise ValueError(f"score_target {cfg.score_target!r}: one of {', '.join(SCORE_TARGETS)}")
         self.cfg = cfg
         self.out = Path(cfg.out).expanduser()
         self.out.mkdir(parents=True, exist_ok=True)
@@ -438,7 +444,8 @@ class Trainer:
         n.backbone.modality_tuning = False  # inference runs the pretrained backbone
         enc = FrameEncoder(n, rgb, xyz, device=self.device, chunk=8, keep_pooled=True)
         propose = self.proposer(enc, xyz, gt) if cfg.so_net_children else None
-        tree = candidate_tree(root, gt, self.rng, propose=propose, max_graphs=cfg.max_graphs, min_size=cfg.min_size)
+        tree = candidate_tree(root, gt, self.rng, propose=propose, max_graphs=cfg.max_graphs, min_size=cfg.min_size,
+                              target=cfg.score_target)
         graphs, targets = tree.graphs, tree.targets
         store = enc.ensure([r for g in graphs for r in enc.graph_items(g)])
         keys: dict[object, int] = {}
@@ -544,6 +551,7 @@ class Trainer:
         final = self.out / "rice.pt"
         data = data_licences(self.cfg.data)  # what the frames were made of → what the weights may be used for
         meta = {"name": "rice", "steps1": self.cfg.steps1, "steps2": self.cfg.steps2, "data": self.cfg.data,
+                "score_target": self.cfg.score_target,
                 "frames": len(self.source.frames), "wall_s_this_run": time.time() - t0,
                 "device": str(self.device), "params": self.nets.param_counts(), "data_licences": data,
                 "licence": weights_licence(data, self.init_meta, Path(self.cfg.init).name if self.cfg.init else "")}
