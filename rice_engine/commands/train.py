@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sgs-geo", action="store_true",
                    help="SGS-Net also weighs geometric boundary evidence (depth steps, concave creases) of every node "
                         "and edge; with --init, its new heads start at zero (the networks score as before)")
+    p.add_argument("--sgs-max", action="store_true",
+                   help="SGS-Net's readout also takes the per-graph maximum of its node and edge features beside "
+                        "the paper's means; with --init, the new head starts at zero (the networks score as before)")
     p.add_argument("--split-geo", action="store_true",
                    help="SplitNet also sees the crop of the geometric boundary map (depth steps, concave creases), "
                         "so its proposals and the merge scores follow the surfaces; with --init, its new head starts "
@@ -63,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
                       delete_only=args.delete_only, pair_weight=args.pair_weight,
                       gt_root_share=args.gt_root_share, classical_root_share=args.classical_root_share,
                       streams_off=None if args.streams_off is None else tuple(x for x in args.streams_off.split(',') if x.strip()), max_graphs=args.max_graphs,
-                      sgs_geo=args.sgs_geo, split_geo=args.split_geo, score_target=args.score_target)
+                      sgs_geo=args.sgs_geo, sgs_max=args.sgs_max, split_geo=args.split_geo, score_target=args.score_target)
     stages = tuple(int(s) for s in args.stages.split(",") if s.strip())
     final = Trainer(cfg).run(stages)
     print(f"weights: {final}")

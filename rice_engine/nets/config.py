@@ -36,6 +36,9 @@ class NetConfig:
     streams_off: tuple[str, ...] = ()
     # SGS-Net also weighs geometric boundary evidence (rice_engine.boundary_evidence) of every node and edge
     sgs_geo: bool = False
+    # SGS-Net's readout also takes the per-graph maximum of the node and edge features (beside the
+    # paper's means), through a head that starts at zero: one bad mask among many can move the score
+    sgs_max: bool = False
     # SplitNet also sees the crop of the boundary map (a depth jump or a concave crease under each pixel)
     split_geo: bool = False
 

@@ -96,7 +96,8 @@ def update_checkpoint_meta(path: Path | str, **changes: Any) -> dict[str, Any]:
 
 
 # modules a checkpoint may lack when a config switch adds them (they start at zero: see SGSNet.geo_v)
-ADDABLE_PREFIXES = {"sgs_geo": ("sgs.geo_v.", "sgs.geo_e."), "split_geo": ("split.geo.",)}
+ADDABLE_PREFIXES = {"sgs_geo": ("sgs.geo_v.", "sgs.geo_e."), "sgs_max": ("sgs.max_out.",),
+                    "split_geo": ("split.geo.",)}
 
 
 def load_checkpoint(path: Path | str, map_location: str = "cpu",

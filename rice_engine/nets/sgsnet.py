@@ -6,7 +6,9 @@ MLP heads and a fusion MLP). L Residual GraphNet Layers:
     e_ij ← ReLU(e_ij + φ_e([v_i, v_j, e_ij]))
     v_i  ← ReLU(v_i + φ_v2([mean_{(i,j)∈E} φ_v1([e_ij, v_j]), v_i]))
 
-then s_G = σ(φ_o([mean_i v_i, mean_ij e_ij])). Graphs are batched by
+then s_G = σ(φ_o([mean_i v_i, mean_ij e_ij])) (with ``cfg.sgs_max`` + φ_m([max_i v_i, max_ij e_ij]), a
+head that starts at zero: a mean over many masks barely moves when one of them is wrong, a maximum
+of a feature can). Graphs are batched by
 concatenating nodes and edges with ``node_graph`` / ``edge_index`` tensors
 (plain ``index_add_`` on CPU, a membership matmul on CUDA; no graph library).
 """
@@ -51,6 +53,16 @@ def segment_mean(x: torch.Tensor, index: torch.Tensor, n: int, dense: Optional[b
     out.index_add_(0, index, x)
     cnt = x.new_zeros((n,)).index_add_(0, index, x.new_ones((x.shape[0],)))
     return out / cnt.clamp(min=1).unsqueeze(1)
+
+
+def segment_max(x: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
+    """Per-group maximum of the rows of x [M, D] (non-negative: ReLU outputs) grouped by index [M]
+    into n groups, 0 for empty groups. A maximum does not depend on the order of the rows, so it is
+    the same from run to run on any device."""
+    out = x.new_zeros((n, x.shape[1]))
+    if x.shape[0]:
+        out = out.scatter_reduce(0, index[:, None].expand(-1, x.shape[1]), x, reduce="amax", include_self=True)
+    return out
 
 
 class ResidualGraphLayer(nn.Module):
@@ -104,6 +116,11 @@ class SGSNet(nn.Module):
         self.fuse = mlp([self.heads.out_dim, 2 * d, d])
         self.layers = nn.ModuleList([ResidualGraphLayer(d, cfg.sgs_groups) for _ in range(cfg.sgs_layers)])
         self.out = gn_mlp([2 * d, 2 * d, d, 1], cfg.sgs_groups)
+        self.use_max = cfg.sgs_max
+        if self.use_max:  # per-graph maxima → an addition to the logit, zero at the start
+            self.max_out = mlp([2 * d, d, 1], last_relu=False)
+            nn.init.zeros_(self.max_out[-1].weight)
+            nn.init.zeros_(self.max_out[-1].bias)
         self.geo = cfg.sgs_geo
         if self.geo:  # boundary evidence → an addition to the initial node / edge features
             from ..boundary_evidence import EDGE_DIM, NODE_DIM
@@ -137,4 +154,9 @@ class SGSNet(nn.Module):
             em = segment_mean(e, node_graph[edge_index[0]], num_graphs)
         else:
             em = v.new_zeros((num_graphs, v.shape[1]))
-        return self.out(torch.cat([vm, em], 1)).squeeze(1)
+        logit = self.out(torch.cat([vm, em], 1)).squeeze(1)
+        if self.use_max:
+            vx = segment_max(v, node_graph, num_graphs)
+            ex = segment_max(e, node_graph[edge_index[0]], num_graphs)
+            logit = logit + self.max_out(torch.cat([vx, ex], 1)).squeeze(1)
+        return logit

@@ -68,6 +68,7 @@ class TrainConfig:
     classical_root_share: float = 0.0  # stage-2 roots from the bundled classical segmenter (rice_engine.initial)
     init: Optional[str] = None  # start from these weights (e.g. to retrain only stage 2)
     sgs_geo: bool = False  # with init: give SGS-Net the boundary-evidence heads (zero at the start) to train
+    sgs_max: bool = False  # … and its readout the per-graph maxima (NetConfig.sgs_max; zero at the start)
     split_geo: bool = False  # … and SplitNet its boundary-map head (trained in stage 1)
     # SplitNet pixel loss: "balanced" (paper: BCE weighted by inverse class frequency) or "plain"
     # (mean BCE, as the reference code); see docs/method.md for the measured comparison.
@@ -253,12 +254,12 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)
         if cfg.init:
-            add = {k: True for k in ("sgs_geo", "split_geo") if getattr(cfg, k)}
+            add = {k: True for k in ("sgs_geo", "sgs_max", "split_geo") if getattr(cfg, k)}
             self.nets, init_meta = load_checkpoint(cfg.init, add=add or None)
             self.init_meta = init_meta or {}  # a start that states nothing: its licence is unknown, not free
         else:
             net = dict(cfg.net)
-            for k in ("sgs_geo", "split_geo"):
+            for k in ("sgs_geo", "sgs_max", "split_geo"):
                 if getattr(cfg, k):
                     net[k] = True
             self.nets = RiceNets(NetConfig.from_dict(net))
