@@ -178,3 +178,21 @@ def test_update_checkpoint_meta_changes_the_rule_and_nothing_else(tmp_path):
     a, b = torch.load(shipped, weights_only=True)["state"], torch.load(ck, weights_only=True)["state"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert Refiner.load(str(ck)).resolve_params().merge_margin == 0.123
+
+
+def test_every_preset_is_a_valid_set_of_rules():
+    """A preset names RefineParams fields (a typo would fail only when a long run reaches it), and
+    margins-x2 doubles every margin of the shipped rules but the add margins (the checkpoint's)."""
+    from rice_engine.types import RefineParams
+
+    for name, rules in G.PRESETS.items():
+        replace(RefineParams(), **rules)  # raises on an unknown field
+        assert json.loads(G.rules_of(name)) == rules
+    from rice_engine import Refiner
+
+    shipped = Refiner.load(device="cpu").resolve_params(RefineParams())
+    doubled = replace(shipped, **G.PRESETS["margins-x2"])
+    for field in ("margin", "merge_margin", "delete_margin"):
+        assert getattr(doubled, field) == pytest.approx(2 * getattr(shipped, field)), field
+    assert doubled.add_margin == shipped.add_margin
+    assert set(G.DEFAULT_PRESETS) <= set(G.PRESETS)

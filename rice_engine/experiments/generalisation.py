@@ -11,7 +11,7 @@ them is not chosen. Op audit: every Merge (Split) on the path from the root to t
 is counted, and counted *right* when the masks it joined cover the same labelled object (the
 masks it made cover different ones).
 
-Few knobs on purpose: a preset is a whole operating point, there are four, and the only thing
+Few knobs on purpose: a preset is a whole operating point, a run takes a handful, and the only thing
 fitted on real frames is which of them a fold takes.
 """
 
@@ -42,6 +42,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "shipped+merges": {"merge_margin": 0.05},  # the checkpoint's rules, merges judged like splits (not 0.2)
     "shipped+merges0.1": {"merge_margin": 0.1},  # ... merges at half the checkpoint's merge margin
     "shipped+merges0.2": {"merge_margin": 0.2},  # the merge margin shipped before 2026-12-20
+    # every margin of the shipped rules doubled (adds as the checkpoint's): for weights whose SGS-Net
+    # regresses the object-normalised target (rice train --score-target objects), whose parent-child
+    # differences are about twice the paper target's on synthetic candidate trees (median |Δ| 0.050
+    # against 0.022)
+    "margins-x2": {"margin": 0.1, "merge_margin": 0.2, "delete_margin": 0.1},
     "paper": {**_PAPER, "min_cut_step": 0.0},  # the paper's rule, never fitted here
     "paper+surface+adds": {**_PAPER, "add_margin": 0.0, "min_cut_step": 0.01},  # ... with adds on the estimate
 }
