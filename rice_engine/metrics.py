@@ -347,7 +347,7 @@ SCORE_TARGETS = ("paper", "objects")
 def graph_score_target(pred: np.ndarray, gt: np.ndarray, kind: str = "paper") -> float:
     """SGS-Net regression target of a candidate segmentation.
 
-    ``kind``: ``"paper"`` = 0.8·overlap_F + 0.2·F@.75 (the paper's, section 3.4); ``"objects"`` =
+    ``kind``: ``"paper"`` = 0.8·overlap_F + 0.2·F@.75 (the paper's); ``"objects"`` =
     0.5·overlap_Fn + 0.5·Fn@.75, the object-normalised measures RICE is judged by: pixel-pooled F
     barely moves when one of several objects is cut in two, merged with a neighbour or joined by
     a false positive (each counts by its pixels), while the normalised ones count objects.

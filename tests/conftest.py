@@ -49,6 +49,27 @@ def one_torch_thread():
     torch.set_num_threads(old)
 
 
+@pytest.fixture
+def added_head(tmp_path):
+    """``added_head(switch)`` → (nets, nets with the head of an addable config switch such as
+    ``"sgs_geo"``, the checkpoint's path): both loaded from one seeded random checkpoint, in eval mode."""
+    import torch
+
+    from rice_engine.nets.config import NetConfig
+    from rice_engine.nets.model import RiceNets, load_checkpoint, save_checkpoint
+
+    def make(switch: str):
+        torch.manual_seed(0)
+        path = tmp_path / "base.pt"
+        save_checkpoint(RiceNets(NetConfig(), pretrained=False), path, half=False)
+        without, _ = load_checkpoint(path)
+        with_head, _ = load_checkpoint(path, add={switch: True})
+        assert not getattr(without.cfg, switch) and getattr(with_head.cfg, switch)
+        return without.eval(), with_head.eval(), path
+
+    return make
+
+
 @pytest.fixture(scope="module")
 def random_nets():
     """Untrained networks of the default size, seeded: for tests of rules, not of what the weights learned."""

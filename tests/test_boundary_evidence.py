@@ -95,24 +95,16 @@ def test_a_cut_between_two_objects_is_told_from_a_cut_along_a_print():
     assert not BoundaryEvidence(cloud(z), valid_of(cloud(z))).pair(a, far).any()  # not touching: nothing
 
 
-def test_zero_initialised_evidence_heads_score_exactly_as_before(tmp_path):
-    from rice_engine.nets.config import NetConfig
-    from rice_engine.nets.model import RiceNets, load_checkpoint, save_checkpoint
+def test_zero_initialised_evidence_heads_score_exactly_as_before(added_head, tmp_path):
+    from rice_engine.nets.model import load_checkpoint, save_checkpoint
 
-    torch.manual_seed(0)
-    base = RiceNets(NetConfig(), pretrained=False)
-    path = tmp_path / "base.pt"
-    save_checkpoint(base, path, half=False)
-    a, _ = load_checkpoint(path)
-    b, _ = load_checkpoint(path, add={"sgs_geo": True})
-    assert not a.cfg.sgs_geo and b.cfg.sgs_geo
+    a, b, path = added_head("sgs_geo")
     d = a.cfg.sgs_dim
     g = torch.Generator().manual_seed(1)
     v, e = torch.rand(5, d, generator=g), torch.rand(4, d, generator=g)
     ei = torch.tensor([[1, 2, 3, 4], [2, 1, 4, 3]])
     ng = torch.tensor([0, 0, 0, 1, 1])
     vg, eg = torch.rand(5, NODE_DIM + 1, generator=g), torch.rand(4, EDGE_DIM, generator=g)
-    a.eval(), b.eval()
     with torch.no_grad():
         sa = a.sgs(v, e, ei, ng, 2)
         sb = b.sgs(v, e, ei, ng, 2, v_geo=vg, e_geo=eg)

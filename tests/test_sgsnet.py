@@ -41,24 +41,17 @@ def test_segment_max_per_group_with_empty_groups_and_gradients():
     assert segment_max(x[:0], index[:0], 2).shape == (2, 5)
 
 
-def test_max_readout_starts_at_zero_and_then_moves_the_score(tmp_path):
+def test_max_readout_starts_at_zero_and_then_moves_the_score(added_head, tmp_path):
     """``--sgs-max`` from shipped weights: the same scores until the new head learns, other scores
     once it has; the head round-trips through a checkpoint."""
-    from rice_engine.nets.config import NetConfig
-    from rice_engine.nets.model import RiceNets, load_checkpoint, save_checkpoint
+    from rice_engine.nets.model import load_checkpoint, save_checkpoint
 
-    torch.manual_seed(0)
-    path = tmp_path / "base.pt"
-    save_checkpoint(RiceNets(NetConfig(), pretrained=False), path, half=False)
-    a, _ = load_checkpoint(path)
-    b, _ = load_checkpoint(path, add={"sgs_max": True})
-    assert not a.cfg.sgs_max and b.cfg.sgs_max
+    a, b, _ = added_head("sgs_max")
     d = a.cfg.sgs_dim
     g = torch.Generator().manual_seed(1)
     v, e = torch.rand(6, d, generator=g), torch.rand(4, d, generator=g)
     ei = torch.tensor([[1, 2, 4, 5], [2, 1, 5, 4]])
     ng = torch.tensor([0, 0, 0, 1, 1, 1])
-    a.eval(), b.eval()
     with torch.no_grad():
         assert torch.equal(a.sgs(v, e, ei, ng, 2), b.sgs(v, e, ei, ng, 2))
         torch.nn.init.normal_(b.sgs.max_out[-1].weight, std=1.0)
