@@ -108,9 +108,11 @@ def test_objects_target_counts_a_cut_object_where_pooled_f_barely_moves() -> Non
         gt[2 + 19 * r:18 + 19 * r, 2 + 19 * c:18 + 19 * c] = k + 1
     cut = gt.copy()
     cut[2:18, 10:18][gt[2:18, 10:18] == 1] = 7
+    # paper: 1 − (.8·11/12 + .2·5/6) = 1/10; objects: 1 − (.5·(5 + 2/3)/7 + .5·5/7) = 5/21
     paper = 1 - graph_score_target(cut, gt)
     objects = 1 - graph_score_target(cut, gt, "objects")
-    assert paper < 0.1 and objects > 1 / 6
+    assert paper == pytest.approx(0.1) and objects == pytest.approx(5 / 21)
+    assert objects > 1 / 6 > paper
     assert graph_score_target(gt, gt, "objects") == 1.0
 
 

@@ -6,6 +6,8 @@ import argparse
 import shutil
 from pathlib import Path
 
+from ..metrics import SCORE_TARGETS  # (rice eval's module imports metrics at start-up already)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the networks on frames in our format (resumable)",
@@ -48,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="SplitNet also sees the crop of the geometric boundary map (depth steps, concave creases), "
                         "so its proposals and the merge scores follow the surfaces; with --init, its new head starts "
                         "at zero (SplitNet predicts as before)")
-    p.add_argument("--score-target", choices=("paper", "objects"), default="paper",
+    p.add_argument("--score-target", choices=SCORE_TARGETS, default="paper",
                    help="stage 2: SGS-Net's regression target: paper = 0.8·F + 0.2·F@.75 (pixel-pooled F), objects = "
                         "0.5·Fn + 0.5·Fn@.75 (object-normalised: a cut, a merge or a false positive counts per object)")
     p.add_argument("--max-graphs", type=int, default=32, help="stage 2: candidate graphs per frame")
