@@ -16,6 +16,9 @@ and summarises it per mask (a node) and per touching pair (an edge):
   their boundary), how well its outline follows it, and how much of the mask has depth;
 - ``pair_features``: how much evidence lies along the boundary two masks share, and the depth gap
   between the two sides there (a cut along a print has neither);
+- ``BoundaryEvidence.unsupported_seams``: how much of a segmentation's seams (boundaries between
+  touching masks) no surface evidence supports, per mask: the seam term the search may weigh
+  beside SGS-Net's score (``RefineParams.seam_weight``);
 - ``BoundaryEvidence.crops``: the map under network crops, for SplitNet (``cfg.split_geo``), whose
   proposals and merge seams then follow the surfaces too.
 
@@ -44,6 +47,10 @@ CREASE_OFFSET = 3  # px before / after a pixel whose normals are compared
 SMOOTH_PX = 5  # box filter of the points before the normals
 BAND_PX = 3  # width of an outline / shared-boundary band
 GAP_FULL = 0.03  # relative depth gap across a shared boundary that counts as a full step
+# a shared boundary is fully supported when this share of its band holds evidence above 0.5 (or a full
+# depth gap lies across it); less is partly unsupported (``seam_support``)
+SEAM_SHARE_FULL = 0.3
+MEASURE_PX = 4  # the map sees a boundary at a point with depth on every point within this (normals, creases)
 
 
 def _ramp(x: np.ndarray, free: float, full: float) -> np.ndarray:
@@ -117,6 +124,19 @@ def _kernel(r: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
+def _sides(ba: np.ndarray, bb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two sides of the boundary two pasted masks share, each ``BAND_PX`` deep (empty: they do not touch)."""
+    k = _kernel(BAND_PX)
+    return ba.astype(bool) & (cv2.dilate(bb, k) > 0), bb.astype(bool) & (cv2.dilate(ba, k) > 0)
+
+
+def seam_support(pair: np.ndarray) -> float:
+    """In [0, 1]: how well surface evidence supports the boundary of a pair (``BoundaryEvidence.pair``):
+    the larger of its band's share of evidence above 0.5, over ``SEAM_SHARE_FULL``, and its depth gap
+    (a full step at 1). Two touching objects meet at a supported seam; a cut along a print has none."""
+    return float(min(max(pair[1] / SEAM_SHARE_FULL, pair[2]), 1.0))
+
+
 class BoundaryEvidence:
     """The evidence of one frame, with the per-mask and per-pair summaries cached by content key."""
 
@@ -127,6 +147,8 @@ class BoundaryEvidence:
         self.map = boundary_map(xyz, valid)
         self._nodes: dict[bytes, np.ndarray] = {}
         self._pairs: dict[tuple[bytes, bytes], np.ndarray] = {}
+        self._measured: dict[tuple[bytes, bytes], float] = {}  # share of a shared band the map can see
+        self._measurable: Optional[np.ndarray] = None
         self._maxed: dict[int, np.ndarray] = {}  # the map max-filtered k × k, for crops (k = 1, 2, 4, 8)
 
     def crops(self, boxes: list[tuple[float, float, float, float]], size: int) -> np.ndarray:
@@ -160,8 +182,30 @@ class BoundaryEvidence:
         k = (a.key, b.key) if a.key < b.key else (b.key, a.key)
         f = self._pairs.get(k)
         if f is None:
-            f = self._pairs[k] = self._pair(a, b)
+            f = self._pairs[k] = self._pair(a, b, k)
         return f
+
+    def unsupported_seams(self, g) -> float:
+        """Σ (1 − ``seam_support``) × ``measured_share`` over the touching pairs of ``g`` (a ``SegGraph``)
+        whose masks share a boundary, over the number of masks: 0 when every seam has a surface step or
+        crease along it (or no depth to tell), about 1/n for one object of n cut along a print."""
+        if not g.masks:
+            return 0.0
+        total = 0.0
+        for i, j in g.touching:
+            a, b = g.masks[i], g.masks[j]
+            f = self.pair(a, b)
+            if f[3] > 0:  # the pair shares a band
+                total += (1.0 - seam_support(f)) * self.measured_share(a, b)
+        return total / len(g.masks)
+
+    def measured_share(self, a: Mask, b: Mask) -> float:
+        """The share of the boundary band ``a`` and ``b`` share where the map can see a boundary: depth on
+        every point within ``MEASURE_PX`` (the normals' smoothing and the crease offset). Where the
+        sensor has no depth along a seam (shadows at occlusion edges, sparse depth), a missing step is
+        no evidence that the seam is false. 0 when they do not touch."""
+        self.pair(a, b)
+        return self._measured[(a.key, b.key) if a.key < b.key else (b.key, a.key)]
 
     def _node(self, m: Mask) -> np.ndarray:
         win = _window(self.hw, m.box, BAND_PX + 1)
@@ -179,17 +223,19 @@ class BoundaryEvidence:
         out[3] = float(np.count_nonzero(valid & bits.astype(bool))) / max(m.area, 1)
         return out
 
-    def _pair(self, a: Mask, b: Mask) -> np.ndarray:
+    def _pair(self, a: Mask, b: Mask, k: tuple[bytes, bytes]) -> np.ndarray:
         box = (min(a.box[0], b.box[0]), min(a.box[1], b.box[1]), max(a.box[2], b.box[2]), max(a.box[3], b.box[3]))
         win = _window(self.hw, box, BAND_PX + 1)
-        ba, bb = _paste(a, win), _paste(b, win)
-        k = _kernel(BAND_PX)
-        side_a = ba.astype(bool) & (cv2.dilate(bb, k) > 0)
-        side_b = bb.astype(bool) & (cv2.dilate(ba, k) > 0)
+        side_a, side_b = _sides(_paste(a, win), _paste(b, win))
         band = side_a | side_b
         out = np.zeros(EDGE_DIM, np.float32)
+        self._measured[k] = 0.0
         if not band.any():
             return out  # neighbours within the graph's edge distance that do not touch
+        if self._measurable is None:  # depth on every point within MEASURE_PX
+            size = 2 * MEASURE_PX + 1
+            self._measurable = cv2.erode(self.valid.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
+        self._measured[k] = float(self._measurable[win][band].mean())
         g = self.map[win]
         out[0] = float(g[band].mean())
         out[1] = float(np.count_nonzero(g[band] > 0.5)) / band.sum()

@@ -129,6 +129,8 @@ class Refiner:
         self.default_delete_margin = self.meta.get("delete_margin")  # None: the margin
         # the smallest surface step (m) along a split's cut: calibrated per checkpoint; 0 = no check
         self.default_min_cut_step = float(self.meta.get("min_cut_step", 0.0))
+        # how much a segmentation's unsupported seams take from SGS-Net's score: per checkpoint; 0 = none
+        self.default_seam_weight = float(self.meta.get("seam_weight", 0.0))
         # how the tree becomes uncertainty: "leaves" (the paper: contours over the leaves),
         # "scored" (every graph SGS-Net weighed, softmax(score / temperature)) or "evidence"
         # (scored, times the SO-Nets' doubts about each mask; their doubt map in the pixel map);
@@ -501,6 +503,8 @@ class Refiner:
                 params = dataclasses.replace(params, **{name: float(params.margin if own is None else own)})
         if params.min_cut_step is None:
             params = dataclasses.replace(params, min_cut_step=self.default_min_cut_step)
+        if params.seam_weight is None:
+            params = dataclasses.replace(params, seam_weight=self.default_seam_weight)
         return params
 
     @staticmethod

@@ -68,7 +68,9 @@ DEADLINE_SAFETY = 1.5
 
 def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[dict]],
                  expandable: bool = True) -> list[float]:
-    """SGS-Net scores in [0, 1] for graphs (each encoded in its own scope in uncached mode).
+    """SGS-Net scores in [0, 1] for graphs (each encoded in its own scope in uncached mode). With
+    ``params.seam_weight`` w > 0 each score is σ(logit(s) − w · u), u the graph's unsupported seams per
+    mask (``BoundaryEvidence.unsupported_seams``): surface evidence weighed beside SGS-Net.
     ``expandable=False``: the search will never expand these graphs (they come from its last
     iteration), so nothing is prepared for their operations."""
     enc = ctx.enc
@@ -113,9 +115,15 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
         e = torch.stack(e_rows).to(dev) if e_rows else torch.zeros((0, d), device=dev)
         ei = torch.tensor([src, dst], dtype=torch.int64, device=dev).reshape(2, -1)
         ng = torch.tensor(node_graph, dtype=torch.int64, device=dev)
-        s = torch.sigmoid(enc.nets.sgs(v, e, ei, ng, len(graphs), **geo)).cpu().numpy()
+        logit = enc.nets.sgs(v, e, ei, ng, len(graphs), **geo).cpu()
     enc.add_time("sgsnet", time.perf_counter() - t)
-    return [float(x) for x in s]
+    w = ctx.params.seam_weight or 0.0
+    if w > 0:
+        t = time.perf_counter()
+        u = torch.tensor([enc.evidence.unsupported_seams(g) for g in graphs], dtype=logit.dtype)
+        logit = logit - w * u
+        enc.add_time("evidence", time.perf_counter() - t)
+    return [float(x) for x in torch.sigmoid(logit).numpy()]
 
 
 def build_tree(ctx: OpContext, root: SegGraph, rng: np.random.Generator,

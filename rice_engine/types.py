@@ -324,6 +324,11 @@ class RefineParams:
     min_cut_step: Optional[float] = _param(None, "float", "a split is proposed only where the surfaces on the two "
                                            "sides of its cut lie at least this far apart (0 = no check)", lo=0, hi=1,
                                            unit="m", source="checkpoint", fallback=0.0, operating_point=True)
+    # a segmentation whose seams no surface evidence supports scores lower (boundary_evidence.unsupported_seams)
+    seam_weight: Optional[float] = _param(None, "float", "SGS-Net's score is taken down by this much (logit units) "
+                                          "per unit of unsupported seams per mask: boundaries between touching "
+                                          "masks with no depth step or crease along them (0 = SGS-Net alone)",
+                                          lo=0, hi=100, source="checkpoint", fallback=0.0, operating_point=True)
     # with more than one, each split child draws one of the mask's cuts
     split_pool: int = _param(1, "int", "alternative cuts kept per mask (1: SplitNet's best cut only, the paper); "
                              "more lets the tree's leaves disagree about a cut", lo=1, hi=5, source="engine",

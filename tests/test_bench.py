@@ -19,8 +19,10 @@ def test_bench_reference_case_cached_equals_uncached_and_is_faster(tmp_path):
     assert ref["speedup_rounds"]["min"] == ref["speedup_rounds"]["max"] > 1.5
     assert ref["cached"]["graphs"] == ref["uncached"]["graphs"] >= 2
     assert r["flops"]["floor_s"] > 0 and r["flops"]["times_floor"] > 1
+    # the shipped checkpoint weighs unsupported seams: the same search with its seam term, timed beside
+    assert ref["seams"]["seam_weight"] == 4.0 and len(ref["seams"]["totals"]) == 1
     text = format_report(r)
-    assert "identical labels: True" in text
+    assert "identical labels: True" in text and "seam term (weight 4)" in text
     json.dumps(r)  # what --json writes
 
 

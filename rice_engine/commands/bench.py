@@ -179,8 +179,8 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
     # implementation runs, whatever a checkpoint's calibrated margins would keep of it (with the
     # shipped ones the tree on this box scene keeps no child, and a one-graph "search" times nothing)
     ref = refiner.resolve_params(RefineParams(threshold=threshold, margin=0.0, add_margin=0.0, merge_margin=0.0,
-                                                delete_margin=0.0, min_cut_step=0.0))
-    out: dict[str, Any] = {"threshold": ref.threshold, "rules": "paper (every margin 0, no surface check)", "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                                                delete_margin=0.0, min_cut_step=0.0, seam_weight=0.0))
+    out: dict[str, Any] = {"threshold": ref.threshold, "rules": "paper (every margin 0, no surface check, SGS-Net alone)", "machine": {"platform": platform.platform(), "processor": platform.processor(),
                                        "torch": torch.__version__, "threads": torch.get_num_threads(),
                                        "device": refiner.device, "torch_cuda": torch.version.cuda,
                                        "gpu": (torch.cuda.get_device_name(torch.device(refiner.device))
@@ -188,14 +188,21 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
                                        "fp32_precision": _fp32_precision()},
                            "model_version": refiner.version, "objects": objects, "size": [w, h],
                            "initial_objects": int(len(np.unique(initial)) - 1)}
-    modes = time_modes(refiner, frame, initial, {"cached": ref, "uncached": replace(ref, cache=False)}, repeats)
+    modes = {"cached": ref, "uncached": replace(ref, cache=False)}
+    if refiner.default_seam_weight > 0:  # the same search with the checkpoint's seam term: what it costs
+        modes["seams"] = replace(ref, seam_weight=refiner.default_seam_weight)
+    modes = time_modes(refiner, frame, initial, modes, repeats)
     cached, uncached = modes["cached"], modes["uncached"]
+    seams = modes.get("seams")
     identical = bool(np.array_equal(cached.pop("labels"), uncached.pop("labels")))
     # per round: the two runs of one round are seconds apart, so their ratio is the least noisy
     rounds = [u / c for c, u in zip(cached["totals"], uncached["totals"])]
     out["reference"] = {"cached": cached, "uncached": uncached, "identical_labels": identical,
                         "speedup": uncached["p50"] / cached["p50"],
                         "speedup_rounds": {"min": min(rounds), "median": _pct(rounds, 50), "max": max(rounds)}}
+    if seams is not None:
+        seams.pop("labels")
+        out["reference"]["seams"] = {**seams, "seam_weight": refiner.default_seam_weight}
     out["flops"] = count_flops(refiner, frame, cached["crops_encoded"])
     out["flops"]["measured_s"] = cached["p50"]
     out["flops"]["times_floor"] = cached["p50"] / out["flops"]["floor_s"]
@@ -236,13 +243,18 @@ def format_report(r: dict[str, Any]) -> str:
              f"reference case: {'×'.join(str(v) for v in r.get('size', (640, 480)))}, {r['objects']} objects ({r['initial_objects']} initial masks), K=3 B=3, 350/1750, "
              f"threshold {r['threshold']}, acceptance: {r.get('rules', 'checkpoint')}",
              "", f"{'mode':<10}{'p50 s':>8}{'p90 s':>8}{'graphs':>8}{'crops':>7}  " + " ".join(f"{s[:10]:>10}" for s in STAGES + ('bookkeeping',))]
-    for mode in ("cached", "uncached"):
+    for mode in ("cached", "uncached", "seams"):
+        if mode not in ref:
+            continue
         c = ref[mode]
         lines.append(f"{mode:<10}{c['p50']:>8.3f}{c['p90']:>8.3f}{c['graphs']:>8}{c['crops_encoded']:>7}  "
                      + " ".join(f"{c['stages_p50'][s]:>10.3f}" for s in STAGES + ("bookkeeping",)))
     sr = ref["speedup_rounds"]
     lines.append(f"cached is {ref['speedup']:.1f}× faster (p50 over p50; per round {sr['min']:.1f}–{sr['max']:.1f}×, "
                  f"median {sr['median']:.1f}×); identical labels: {ref['identical_labels']}")
+    if "seams" in ref:
+        lines.append(f"seams: cached, with the checkpoint's seam term (weight {ref['seams']['seam_weight']:g}): "
+                     f"{ref['seams']['p50'] / ref['cached']['p50']:.2f}× the cached p50")
     f = r["flops"]
     lines.append(f"FLOPs: backbone {f['backbone_flops'] / 1e9:.2f} G + {f['crops']} crops × {f['crop_flops'] / 1e6:.0f} M "
                  f"= {f['total_flops'] / 1e9:.2f} G; at the measured GEMM rate {f['gemm_flops_per_s'] / 1e9:.0f} GFLOP/s "

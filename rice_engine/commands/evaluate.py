@@ -277,6 +277,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the margin for children of the Delete op (default: the checkpoint's)")
     g.add_argument("--min-cut-step", type=float, default=None,
                    help="metres: a split needs this surface step along its cut (default: the checkpoint's; 0 = off)")
+    g.add_argument("--seam-weight", type=float, default=None,
+                   help="logit units SGS-Net's score loses per unit of unsupported seams per mask (default: the "
+                        "checkpoint's; 0 = SGS-Net alone)")
     g.add_argument("--foreground-gate", type=float, default=RefineParams.foreground_gate,
                    help="with --foreground labels: initial masks with less than this share in the foreground are "
                         f"dropped as background (default {RefineParams.foreground_gate}; 0 = off)")
@@ -329,7 +332,8 @@ def _run_experiments(args: argparse.Namespace) -> int:
                           cache=args.cache, holdout_limit=args.holdout_limit, report_only=args.report_only, presets=[p.strip() for p in args.presets.split(",")] if args.presets else None,
                           params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
                                               merge_margin=args.merge_margin, delete_margin=args.delete_margin,
-                                              min_cut_step=args.min_cut_step, split_pool=args.split_pool,
+                                              min_cut_step=args.min_cut_step, seam_weight=args.seam_weight,
+                                              split_pool=args.split_pool,
                                               foreground_gate=args.foreground_gate))
     md = markdown(out)
     print(md)

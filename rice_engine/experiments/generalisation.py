@@ -47,6 +47,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # differences are about twice the paper target's on synthetic candidate trees (median |Δ| 0.050
     # against 0.022)
     "margins-x2": {"margin": 0.1, "merge_margin": 0.2, "delete_margin": 0.1},
+    # SGS-Net's score taken down by the segmentation's unsupported seams (boundary_evidence.unsupported_seams):
+    # 2, 4 and 8 logit units per unit of unsupported seam per mask (rice_v1 ships 4 since session 16;
+    # no-seams: SGS-Net alone, the rules before)
+    "no-seams": {"seam_weight": 0.0},
+    "shipped+seams2": {"seam_weight": 2.0},
+    "shipped+seams4": {"seam_weight": 4.0},
+    "shipped+seams8": {"seam_weight": 8.0},
+    "shipped+surface+seams4": {"min_cut_step": 0.01, "seam_weight": 4.0},  # for weights whose folds take the check
     "paper": {**_PAPER, "min_cut_step": 0.0},  # the paper's rule, never fitted here
     "paper+surface+adds": {**_PAPER, "add_margin": 0.0, "min_cut_step": 0.01},  # ... with adds on the estimate
 }

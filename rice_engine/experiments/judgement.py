@@ -12,7 +12,8 @@ them) is scored beside
 
 The truth *wins* a pair when the search would keep it: the candidate does not score more than
 ``margin`` (``add_margin`` / ``merge_margin`` / ``delete_margin`` for those ops) above it (the tree's acceptance rule).
-It wins *strictly* when SGS-Net scores it above the candidate (no margin: the judge, not the rule);
+It wins *strictly* when the judge scores it above the candidate (no margin: the judge, not the rule;
+the judge is SGS-Net, its score taken down by the unsupported seams when ``seam_weight`` > 0);
 both are reported, overall, per kind and per group of frames (a video). SplitNet's
 proposals are those that pass the surface-step check (``min_cut_step``); the line splits are
 judged by SGS-Net alone. Proposals that truly improve on the kept
@@ -120,7 +121,8 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
                               "truth_wins_strict": share([b for v in kinds.values() for _, b in v])}}
               for g, kinds in sorted(by_group.items())}
     return {"margin": p.margin_for("split"), "add_margin": p.margin_for("add"), "merge_margin": p.margin_for("merge"),
-            "delete_margin": p.margin_for("delete"), "min_cut_step": p.min_cut_step, "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
+            "delete_margin": p.margin_for("delete"), "min_cut_step": p.min_cut_step, "seam_weight": p.seam_weight,
+            "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
             "repeats": repeats,
             "kinds": {k: {"pairs": len(v), "truth_wins": share(v),
                           "truth_wins_strict": share(strict[k]),
@@ -144,8 +146,10 @@ def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:
              f"margin {r['margin']:.3f}, add margin {r.get('add_margin', r['margin']):.3f}, "
              f"merge margin {r.get('merge_margin', r['margin']):.3f}, delete margin "
              f"{r.get('delete_margin', r['margin']):.3f}, surface step "
-             f"{1000 * (r.get('min_cut_step') or 0):.0f} mm, threshold {r['threshold']:.2f})", "",
-             "| candidate | pairs | truth wins (the rule: within the margin) | strictly (SGS-Net scores the truth higher) "
+             f"{1000 * (r.get('min_cut_step') or 0):.0f} mm, seam weight {r.get('seam_weight') or 0:g}, "
+             f"threshold {r['threshold']:.2f})", "",
+             "| candidate | pairs | truth wins (the rule: within the margin) | strictly (the judge scores the truth "
+             "higher: SGS-Net, less the seam term when weighed) "
              "| median SGS-Net gap (candidate − truth) |", "|---|---|---|---|---|"]
 
     def pct(v: dict, key: str) -> str:
