@@ -130,11 +130,12 @@ def _sides(ba: np.ndarray, bb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ba.astype(bool) & (cv2.dilate(bb, k) > 0), bb.astype(bool) & (cv2.dilate(ba, k) > 0)
 
 
-def seam_support(pair: np.ndarray) -> float:
-    """In [0, 1]: how well surface evidence supports the boundary of a pair (``BoundaryEvidence.pair``):
-    the larger of its band's share of evidence above 0.5, over ``SEAM_SHARE_FULL``, and its depth gap
-    (a full step at 1). Two touching objects meet at a supported seam; a cut along a print has none."""
-    return float(min(max(pair[1] / SEAM_SHARE_FULL, pair[2]), 1.0))
+def seam_support(share: float, gap: float) -> float:
+    """In [0, 1]: how well surface evidence supports a shared boundary: the larger of the share of its
+    measured band with evidence above 0.5, over ``SEAM_SHARE_FULL``, and the depth gap across it (the
+    pair's third feature: a full step at 1). Two touching objects meet at a supported seam; a cut
+    along a print has none."""
+    return float(min(max(share / SEAM_SHARE_FULL, gap), 1.0))
 
 
 class BoundaryEvidence:
@@ -147,7 +148,8 @@ class BoundaryEvidence:
         self.map = boundary_map(xyz, valid)
         self._nodes: dict[bytes, np.ndarray] = {}
         self._pairs: dict[tuple[bytes, bytes], np.ndarray] = {}
-        self._measured: dict[tuple[bytes, bytes], float] = {}  # share of a shared band the map can see
+        # per touching pair: (share of the shared band the map can see, share of that part with evidence > 0.5)
+        self._measured: dict[tuple[bytes, bytes], tuple[float, float]] = {}
         self._measurable: Optional[np.ndarray] = None
         self._maxed: dict[int, np.ndarray] = {}  # the map max-filtered k × k, for crops (k = 1, 2, 4, 8)
 
@@ -179,16 +181,18 @@ class BoundaryEvidence:
     def pair(self, a: Mask, b: Mask) -> np.ndarray:
         """float32 [EDGE_DIM]: mean evidence on the shared boundary band, its share above 0.5, the
         depth gap across it (relative, /GAP_FULL, ≤ 3), the band's length / √(smaller area)."""
-        k = (a.key, b.key) if a.key < b.key else (b.key, a.key)
+        k = self._key(a, b)
         f = self._pairs.get(k)
         if f is None:
             f = self._pairs[k] = self._pair(a, b, k)
         return f
 
     def unsupported_seams(self, g) -> float:
-        """Σ (1 − ``seam_support``) × ``measured_share`` over the touching pairs of ``g`` (a ``SegGraph``)
-        whose masks share a boundary, over the number of masks: 0 when every seam has a surface step or
-        crease along it (or no depth to tell), about 1/n for one object of n cut along a print."""
+        """Σ (1 − support) × measured × length over the touching pairs of ``g`` (a ``SegGraph``), over the
+        number of masks. support: ``seam_support`` of the measured part of the shared band; measured: its
+        share of the band (``measured_share``); length: the pair's band length / √(smaller area), at most 1
+        (two masks that meet at a corner share next to no seam). 0 when every seam has a surface step or
+        crease along it (or no depth to tell); about 1/n for one of n masks cut in two along a print."""
         if not g.masks:
             return 0.0
         total = 0.0
@@ -196,16 +200,21 @@ class BoundaryEvidence:
             a, b = g.masks[i], g.masks[j]
             f = self.pair(a, b)
             if f[3] > 0:  # the pair shares a band
-                total += (1.0 - seam_support(f)) * self.measured_share(a, b)
+                measured, share = self._measured[self._key(a, b)]
+                total += (1.0 - seam_support(share, float(f[2]))) * measured * min(float(f[3]), 1.0)
         return total / len(g.masks)
 
     def measured_share(self, a: Mask, b: Mask) -> float:
         """The share of the boundary band ``a`` and ``b`` share where the map can see a boundary: depth on
-        every point within ``MEASURE_PX`` (the normals' smoothing and the crease offset). Where the
-        sensor has no depth along a seam (shadows at occlusion edges, sparse depth), a missing step is
-        no evidence that the seam is false. 0 when they do not touch."""
+        every point within ``MEASURE_PX`` (the normals' smoothing and the crease offset; none beyond the
+        image's edge). Where the sensor has no depth along a seam (shadows at occlusion edges, sparse
+        depth), a missing step is no evidence that the seam is false. 0 when they do not touch."""
         self.pair(a, b)
-        return self._measured[(a.key, b.key) if a.key < b.key else (b.key, a.key)]
+        return self._measured[self._key(a, b)][0]
+
+    @staticmethod
+    def _key(a: Mask, b: Mask) -> tuple[bytes, bytes]:
+        return (a.key, b.key) if a.key < b.key else (b.key, a.key)
 
     def _node(self, m: Mask) -> np.ndarray:
         win = _window(self.hw, m.box, BAND_PX + 1)
@@ -229,14 +238,18 @@ class BoundaryEvidence:
         side_a, side_b = _sides(_paste(a, win), _paste(b, win))
         band = side_a | side_b
         out = np.zeros(EDGE_DIM, np.float32)
-        self._measured[k] = 0.0
+        self._measured[k] = (0.0, 0.0)
         if not band.any():
             return out  # neighbours within the graph's edge distance that do not touch
-        if self._measurable is None:  # depth on every point within MEASURE_PX
+        if self._measurable is None:  # depth on every point within MEASURE_PX, and none beyond the image
             size = 2 * MEASURE_PX + 1
-            self._measurable = cv2.erode(self.valid.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
-        self._measured[k] = float(self._measurable[win][band].mean())
+            self._measurable = cv2.erode(self.valid.astype(np.uint8), np.ones((size, size), np.uint8),
+                                         borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
         g = self.map[win]
+        seen = band & self._measurable[win]
+        n_seen = int(np.count_nonzero(seen))
+        self._measured[k] = (n_seen / int(band.sum()),
+                             float(np.count_nonzero(g[seen] > 0.5)) / n_seen if n_seen else 0.0)
         out[0] = float(g[band].mean())
         out[1] = float(np.count_nonzero(g[band] > 0.5)) / band.sum()
         z, valid = self.z[win], self.valid[win]

@@ -387,7 +387,8 @@ class Refiner:
 
         ``labels``: integer H×W, 0 = background, any other id = one object (all 0 is valid: the
         background-only graph is scored). Returns SGS-Net's estimate of 0.8·F + 0.2·F@.75 of
-        ``labels`` against the unknown ground truth, DeleteNet's keep probability per mask (under
+        ``labels`` against the unknown ground truth (less the checkpoint's seam term,
+        ``RefineParams.seam_weight``: the score the search compares), DeleteNet's keep probability per mask (under
         its input id) and the Add op's candidates: foreground regions no mask covers, from
         ``foreground`` (bool H×W) or, without it, the table-plane estimate. Masks under
         ``min_size`` px (default ``RefineParams().min_size``) are left out of the scored graph and

@@ -148,12 +148,21 @@ def test_run_on_real_weights_is_resumable_and_reported(tmp_path):
     assert "| v0 |" in md and "| **worst** |" in md
 
     class NoRefine:  # a resumed run must not refine again
+        version = refiner.version
+
         def refine(self, *a, **k):
             raise AssertionError("refined although cached")
 
     again = G.run_generalisation(NoRefine(), frames, "boxes", base, presets=("shipped", "paper"), methods=methods,
                                  cache=cache)
     assert G.markdown(again) == md
+    other = NoRefine()
+    other.version = "rice@another-checkpoint"  # other weights, or the same with other rules in their meta
+    with pytest.raises(AssertionError, match="refined although cached"):
+        G.run_generalisation(other, frames, "boxes", base, presets=("shipped", "paper"), methods=methods,
+                             cache=cache)
+    assert G.run_generalisation(other, frames, "boxes", base, presets=("shipped", "paper"), methods=methods,
+                                cache=cache, run=False)["folds"] == []  # nothing of the other checkpoint's is reported
     with pytest.raises(AssertionError):
         G.run_generalisation(NoRefine(), frames, "boxes", replace(base), presets=("shipped", "paper+surface"),
                              methods=methods, cache=cache)

@@ -38,12 +38,12 @@ def depth(stepped: bool) -> np.ndarray:
 
 
 def test_a_seam_is_supported_by_a_share_of_evidence_or_a_depth_gap():
-    # pair features: mean evidence, share above 0.5, depth gap (1 = a full step), length
-    assert seam_support(np.array([0.0, SEAM_SHARE_FULL / 2, 0.0, 1.0])) == pytest.approx(0.5)
-    assert seam_support(np.array([0.0, 0.0, 0.25, 1.0])) == pytest.approx(0.25)
-    assert seam_support(np.array([0.0, SEAM_SHARE_FULL / 4, 0.5, 1.0])) == pytest.approx(0.5)  # the larger
-    assert seam_support(np.array([0.0, 0.9, 3.0, 1.0])) == 1.0  # capped
-    assert seam_support(np.zeros(4)) == 0.0
+    # (share of the measured band with evidence above 0.5, depth gap: 1 = a full step)
+    assert seam_support(SEAM_SHARE_FULL / 2, 0.0) == pytest.approx(0.5)
+    assert seam_support(0.0, 0.25) == pytest.approx(0.25)
+    assert seam_support(SEAM_SHARE_FULL / 4, 0.5) == pytest.approx(0.5)  # the larger
+    assert seam_support(0.9, 3.0) == 1.0  # capped
+    assert seam_support(0.0, 0.0) == 0.0
 
 
 def test_unsupported_seams_counts_a_print_and_not_a_step():
@@ -78,6 +78,31 @@ def test_a_seam_without_depth_along_it_is_not_counted():
     assert half.unsupported_seams(g) < full.unsupported_seams(g)
 
 
+def test_masks_that_meet_at_a_corner_share_next_to_no_seam():
+    z = depth(False)
+    ev = BoundaryEvidence(cloud(z), valid_of(cloud(z)))
+    corner = SegGraph.from_labels(labels_of(rect(30, 30, 60, 80), rect(60, 80, 90, 130)), 250, 10)
+    assert corner.touching  # diagonal neighbours touch …
+    assert ev.unsupported_seams(corner) < 0.05  # … along next to nothing
+    side = SegGraph.from_labels(labels_of(LEFT, RIGHT), 250, 10)
+    assert ev.unsupported_seams(side) > 0.4
+
+
+def test_a_seam_at_the_image_edge_is_measured_only_inside_the_image():
+    # two masks whose shared boundary runs to the bottom edge of the image: the last rows have no
+    # neighbours below them, so the map cannot see a crease there
+    z = flat()
+    z[LEFT] = z[RIGHT] = 0.70
+    left, right = rect(30, 30, H, 80), rect(30, 80, H, 130)
+    z[left | right] = 0.70
+    ev = BoundaryEvidence(cloud(z), valid_of(cloud(z)))
+    a, b = SegGraph.from_labels(labels_of(left, right), 250, 10).masks
+    inner = BoundaryEvidence(cloud(depth(False)), valid_of(cloud(depth(False))))
+    ia, ib = SegGraph.from_labels(labels_of(LEFT, RIGHT), 250, 10).masks
+    assert inner.measured_share(ia, ib) == 1.0
+    assert ev.measured_share(a, b) < 1.0  # the rows within MEASURE_PX of the edge are not measured
+
+
 def _scores(nets, z: np.ndarray, graphs, w: float) -> list[float]:
     from rice_engine.encoding import FrameEncoder
     from rice_engine.tree import score_graphs
@@ -102,7 +127,7 @@ def test_the_term_takes_the_score_down_in_logit_units(random_nets):
     assert s4[0] < s0[0]
     assert s4[1] == s0[1]  # no seam, nothing taken
     zs = depth(True)
-    assert _scores(random_nets, zs, [two], 4.0) == _scores(random_nets, zs, [two], 0.0)  # a supported seam
+    assert _scores(random_nets, zs, [two], 4.0) == pytest.approx(_scores(random_nets, zs, [two], 0.0), rel=1e-6)
 
 
 def test_the_weight_comes_from_the_checkpoint_unless_the_request_sets_it(random_nets):
@@ -133,9 +158,23 @@ def test_the_search_merges_a_cut_along_a_print_that_sgsnet_alone_keeps(random_ne
     probe = run(0.0, -1.0)  # every merge kept: what SGS-Net alone scores the root and the merge
     root = probe.tree.nodes[0].score
     merge = max(n.score for n in probe.tree.nodes[1:] if n.op == "merge")
-    assert root > 0.05
     margin = max(merge - root, 0.0) + 0.05  # a margin SGS-Net's own difference does not clear
+    assert merge > margin  # … but the merge clears it once the root's seam costs the root nearly everything
     alone, weighed = run(0.0, margin), run(50.0, margin)
     assert len(np.unique(alone.labels[alone.labels > 0])) == 2  # SGS-Net alone keeps the cut
     assert weighed.tree.nodes[0].score < 1e-6  # the root's printed seam costs it nearly everything
     assert len(np.unique(weighed.labels[weighed.labels > 0])) == 1  # the print's two halves merged
+
+
+def test_the_score_of_a_segmentation_is_the_one_the_search_compares(random_nets):
+    """``Refiner.assess`` (the Score RPC) applies the checkpoint's seam term, as the search does."""
+    from rice_engine import Refiner
+
+    frame = Frame(np.full((H, W, 3), 128, np.uint8), depth=depth(False),
+                  intrinsics=Intrinsics(fx=F, fy=F, cx=W / 2, cy=H / 2))
+    plain = Refiner(random_nets, torch.device("cpu"), "plain")
+    seams = Refiner(random_nets, torch.device("cpu"), "seams", {"seam_weight": 50.0})
+    cut = labels_of(LEFT, RIGHT)  # the print cut in two: an unsupported seam
+    assert seams.assess(frame, cut).score < 1e-6 < plain.assess(frame, cut).score
+    whole = labels_of(LEFT | RIGHT)  # no seam: nothing taken
+    assert seams.assess(frame, whole).score == pytest.approx(plain.assess(frame, whole).score, rel=1e-6)

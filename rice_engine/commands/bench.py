@@ -25,7 +25,8 @@ import numpy as np
 
 from ..types import Frame, Intrinsics, RefineParams
 
-STAGES = ("backbone", "foreground", "graph", "encoder", "split_sampling", "deletenet", "sgsnet", "uncertainty")
+STAGES = ("backbone", "foreground", "graph", "encoder", "split_sampling", "deletenet", "sgsnet", "evidence",
+          "uncertainty")
 
 
 def bench_scene(n_objects: int = 20, seed: int = 0, h: int = 480, w: int = 640) -> tuple[Frame, np.ndarray]:

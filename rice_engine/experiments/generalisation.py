@@ -82,9 +82,13 @@ class Record:
     splits: int = 0
     splits_right: int = 0
     rules: str = ""  # the preset's overrides (JSON) when the record was made: a changed preset is run again
+    # the checkpoint that made it (Refiner.version: name@content digest; its meta holds the shipped rules), so
+    # that other weights, or the same weights with recalibrated rules, run again ("": made before 2026-12-24,
+    # session 16, never reused)
+    model: str = ""
 
     def key(self) -> tuple:
-        return (self.dataset, self.frame, self.preset, self.method, self.foreground, self.rules)
+        return (self.dataset, self.frame, self.preset, self.method, self.foreground, self.rules, self.model)
 
 
 def rules_of(preset: str) -> str:
@@ -154,10 +158,11 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
     sink = cache.open("a") if cache is not None else None
     # every other frame first, so that an interrupted run has all presets on the same half of the frames
     todo = [(p, m, f, i) for parity in (0, 1) for p in presets for m in methods for f in foregrounds
-            for i in range(parity, len(frames), 2) if (dataset, frames[i][0], p, m, f, rules_of(p)) not in done]
+            for i in range(parity, len(frames), 2)
+            if (dataset, frames[i][0], p, m, f, rules_of(p), refiner.version) not in done]
     initials: dict[tuple[str, int], np.ndarray] = {}
     out = [r for r in done.values() if r.dataset == dataset and r.preset in presets and r.method in methods
-           and r.foreground in foregrounds and r.rules == rules_of(r.preset)]
+           and r.foreground in foregrounds and r.rules == rules_of(r.preset) and r.model == refiner.version]
     try:
         for p, m, f, i in tqdm(todo, desc=f"generalisation {dataset}", unit="refine", disable=not todo):
             name, frame, gt = frames[i]
@@ -169,7 +174,7 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
             best = res.tree.best(params.use_sgs)
             rec = Record(dataset, group_of(name), name, p, m, f, float(frame_metrics(init, gt)["Fn@.75"]),
                          float(frame_metrics(res.labels, gt)["Fn@.75"]), **path_op_audit(res.tree, best, gt),
-                         rules=rules_of(p))
+                         rules=rules_of(p), model=refiner.version)
             out.append(rec)
             if sink is not None:
                 sink.write(json.dumps(rec.__dict__) + "\n")
@@ -305,12 +310,14 @@ def run_generalisation(refiner, frames, dataset: str, base: RefineParams, *, hol
     if run:
         recs = run_records(refiner, frames, dataset, presets, methods, FOREGROUNDS, base, cache)
     else:
-        recs = [r for r in _read_cache(cache) if r.dataset == dataset and r.rules == rules_of(r.preset)]
+        recs = [r for r in _read_cache(cache) if r.dataset == dataset and r.rules == rules_of(r.preset)
+                and r.model == refiner.version]
     recs = complete([r for r in recs if r.preset in presets and r.method in methods], presets)
     hold: list[Record] = []
     for name, fr in holdouts:
         got = (run_records(refiner, fr, name, presets, HOLDOUT_METHODS, FOREGROUNDS, base, cache) if run
-               else [r for r in _read_cache(cache) if r.dataset == name and r.rules == rules_of(r.preset)])
+               else [r for r in _read_cache(cache) if r.dataset == name and r.rules == rules_of(r.preset)
+                     and r.model == refiner.version])
         hold += complete([r for r in got if r.preset in presets and r.method in HOLDOUT_METHODS], presets)
     folds = lovo(recs, presets, hold)
     per_fold = [headline(f["table"]) for f in folds["folds"]]

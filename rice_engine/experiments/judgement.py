@@ -16,10 +16,10 @@ It wins *strictly* when the judge scores it above the candidate (no margin: the 
 the judge is SGS-Net, its score taken down by the unsupported seams when ``seam_weight`` > 0);
 both are reported, overall, per kind and per group of frames (a video). SplitNet's
 proposals are those that pass the surface-step check (``min_cut_step``); the line splits are
-judged by SGS-Net alone. Proposals that truly improve on the kept
+judged by the judge alone (no surface-step check). Proposals that truly improve on the kept
 truth (it can lack an object under ``min_size`` px, which Add may restore) are counted apart and
 left out of the win shares. Over all candidates and the truths, the Spearman correlation
-between SGS-Net's score and the true 0.8·F + 0.2·F@.75 is reported too.
+between the judge's score and the true 0.8·F + 0.2·F@.75 is reported too.
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:
              f"threshold {r['threshold']:.2f})", "",
              "| candidate | pairs | truth wins (the rule: within the margin) | strictly (the judge scores the truth "
              "higher: SGS-Net, less the seam term when weighed) "
-             "| median SGS-Net gap (candidate − truth) |", "|---|---|---|---|---|"]
+             "| median gap of the judge's scores (candidate − truth) |", "|---|---|---|---|---|"]
 
     def pct(v: dict, key: str) -> str:
         x = v.get(key, float("nan"))
@@ -174,7 +174,7 @@ def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:
                                                              f"{pct(v['overall'], 'truth_wins')} |")
         lines.append("")
     lines += ["",
-              f"Spearman (SGS-Net score vs true 0.8·F + 0.2·F@.75, all candidates and truths): {r['spearman']:.3f}. "
+              f"Spearman (the judge's score vs true 0.8·F + 0.2·F@.75, all candidates and truths): {r['spearman']:.3f}. "
               f"Proposals that truly improve on the kept truth (left out): "
               + ", ".join(f"{k} {n}" for k, n in r["improving_proposals"].items()) + "", ""]
     return lines

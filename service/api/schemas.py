@@ -74,7 +74,8 @@ class ScoreResponseJSON(BaseModel):
     model_version: str
     width: int
     height: int
-    score: float = Field(description="SGS-Net's estimate of 0.8·F + 0.2·F@.75 against the unknown truth, in [0, 1]")
+    score: float = Field(description="SGS-Net's estimate of 0.8·F + 0.2·F@.75 against the unknown truth, in [0, 1], "
+                               "less the checkpoint's seam term (the score the search compares)")
     num_objects: int
     objects: list[ScoredObjectOut] = Field(description="every id of the labels, in increasing order")
     missed: list[MissedOut] = Field(description="foreground no mask covers (the Add operation's candidates)")
