@@ -161,7 +161,8 @@ def test_the_search_merges_a_cut_along_a_print_that_sgsnet_alone_keeps(random_ne
     margin = max(merge - root, 0.0) + 0.05  # a margin SGS-Net's own difference does not clear
     assert merge > margin  # … but the merge clears it once the root's seam costs the root nearly everything
     alone, weighed = run(0.0, margin), run(50.0, margin)
-    assert len(np.unique(alone.labels[alone.labels > 0])) == 2  # SGS-Net alone keeps the cut
+    # the precondition, by construction of the margin: SGS-Net alone keeps the cut
+    assert len(np.unique(alone.labels[alone.labels > 0])) == 2
     assert weighed.tree.nodes[0].score < 1e-6  # the root's printed seam costs it nearly everything
     assert len(np.unique(weighed.labels[weighed.labels > 0])) == 1  # the print's two halves merged
 

@@ -139,6 +139,11 @@ def path_op_audit(tree, best: int, gt: np.ndarray) -> dict[str, int]:
     return out
 
 
+def _current(r: Record, version: str) -> bool:
+    """A cached record of the preset as it is now, made by the checkpoint ``version``."""
+    return r.rules == rules_of(r.preset) and r.model == version
+
+
 def _read_cache(cache: Optional[Path]) -> list[Record]:
     if cache is None or not cache.is_file():
         return []
@@ -162,7 +167,7 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
             if (dataset, frames[i][0], p, m, f, rules_of(p), refiner.version) not in done]
     initials: dict[tuple[str, int], np.ndarray] = {}
     out = [r for r in done.values() if r.dataset == dataset and r.preset in presets and r.method in methods
-           and r.foreground in foregrounds and r.rules == rules_of(r.preset) and r.model == refiner.version]
+           and r.foreground in foregrounds and _current(r, refiner.version)]
     try:
         for p, m, f, i in tqdm(todo, desc=f"generalisation {dataset}", unit="refine", disable=not todo):
             name, frame, gt = frames[i]
@@ -310,14 +315,12 @@ def run_generalisation(refiner, frames, dataset: str, base: RefineParams, *, hol
     if run:
         recs = run_records(refiner, frames, dataset, presets, methods, FOREGROUNDS, base, cache)
     else:
-        recs = [r for r in _read_cache(cache) if r.dataset == dataset and r.rules == rules_of(r.preset)
-                and r.model == refiner.version]
+        recs = [r for r in _read_cache(cache) if r.dataset == dataset and _current(r, refiner.version)]
     recs = complete([r for r in recs if r.preset in presets and r.method in methods], presets)
     hold: list[Record] = []
     for name, fr in holdouts:
         got = (run_records(refiner, fr, name, presets, HOLDOUT_METHODS, FOREGROUNDS, base, cache) if run
-               else [r for r in _read_cache(cache) if r.dataset == name and r.rules == rules_of(r.preset)
-                     and r.model == refiner.version])
+               else [r for r in _read_cache(cache) if r.dataset == name and _current(r, refiner.version)])
         hold += complete([r for r in got if r.preset in presets and r.method in HOLDOUT_METHODS], presets)
     folds = lovo(recs, presets, hold)
     per_fold = [headline(f["table"]) for f in folds["folds"]]

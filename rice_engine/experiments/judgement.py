@@ -15,8 +15,8 @@ The truth *wins* a pair when the search would keep it: the candidate does not sc
 It wins *strictly* when the judge scores it above the candidate (no margin: the judge, not the rule;
 the judge is SGS-Net, its score taken down by the unsupported seams when ``seam_weight`` > 0);
 both are reported, overall, per kind and per group of frames (a video). SplitNet's
-proposals are those that pass the surface-step check (``min_cut_step``); the line splits are
-judged by the judge alone (no surface-step check). Proposals that truly improve on the kept
+proposals are those that pass the surface-step check (``min_cut_step``); the line splits face no
+surface-step check. Proposals that truly improve on the kept
 truth (it can lack an object under ``min_size`` px, which Add may restore) are counted apart and
 left out of the win shares. Over all candidates and the truths, the Spearman correlation
 between the judge's score and the true 0.8·F + 0.2·F@.75 is reported too.
