@@ -171,6 +171,24 @@ def test_add_crops_ride_in_the_scoring_chunk_and_score_as_uncached(refiner):
     assert np.array_equal(out[True][0], out[False][0])
 
 
+def test_add_offers_no_region_without_depth(refiner):
+    """The box left out is offered to Add while the sensor sees it; with its depth gone (a hole in the
+    depth image, as a sensor's shadow beside an object) the same foreground offers nothing."""
+    frame, gt = box_scene()
+    initial = np.where(gt == 3, 0, gt)
+    g = SegGraph.from_labels(initial, SMALL["min_size"])
+    found = []
+    for depth_gone in (False, True):
+        depth = frame.depth.copy()
+        if depth_gone:
+            depth[gt == 3] = 0
+        f = Frame(frame.rgb, depth=depth, intrinsics=frame.intrinsics)
+        enc = FrameEncoder(refiner.nets, f.rgb, f.point_cloud(), device=torch.device("cpu"))
+        ctx = OpContext(enc, RefineParams(seed=0, **SMALL), gt > 0)
+        found.append(len(ctx.add_proposals(g, enc.new_scope()).scores))
+    assert found == [1, 0]
+
+
 def test_graphs_the_search_will_not_expand_get_no_split_maps_and_the_same_score(refiner, scene):
     from rice_engine.tree import score_graphs
 

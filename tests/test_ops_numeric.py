@@ -389,6 +389,30 @@ def test_add_candidates_ignore_the_ring_of_a_foreground_that_reaches_past_the_ma
         assert (cands[0] & obj).sum() == obj.sum() and not (cands[0] & (labels > 0)).any()
 
 
+def test_add_candidates_need_depth_on_a_tenth_of_their_pixels():
+    """A hole in the depth image (a sensor shadow beside an object) is no object: with ``seen`` a
+    candidate needs depth on MIN_SEEN of its pixels; one just above it is kept, one just below dropped."""
+    from rice_engine.ops.add import MIN_SEEN
+
+    H, W = 120, 160
+    labels = np.zeros((H, W), np.uint16)
+    shadow = rect((H, W), 10, 40, 10, 40)  # 900 px
+    seen_obj = rect((H, W), 60, 90, 100, 130)
+    fg = shadow | seen_obj
+    seen = np.ones((H, W), bool)
+    seen[shadow] = False
+    assert [iou(c, seen_obj) for c in add_candidates(fg, labels, 250, seen=seen)] == [1.0]
+    assert len(add_candidates(fg, labels, 250)) == 2  # without the depth: both
+    ys, xs = np.nonzero(shadow)
+    k = int(np.ceil(MIN_SEEN * shadow.sum()))
+    seen[ys[:k], xs[:k]] = True  # depth on just MIN_SEEN of the shadow: kept
+    assert len(add_candidates(fg, labels, 250, seen=seen)) == 2
+    seen[ys[k - 1], xs[k - 1]] = False  # one pixel less: dropped
+    assert len(add_candidates(fg, labels, 250, seen=seen)) == 1
+    with pytest.raises(ValueError):
+        add_candidates(fg, labels, 250, seen=seen[:-1])
+
+
 def test_add_candidates_keeps_bridged_blobs_apart():
     H, W = 80, 120
     fg = rect((H, W), 10, 40, 10, 40) | rect((H, W), 10, 40, 60, 90) | rect((H, W), 25, 26, 40, 60)

@@ -83,12 +83,18 @@ def test_score_over_rest_and_grpc_is_the_engines(server, engine, scene) -> None:
 
 
 def test_score_of_a_merge_is_lower_over_the_wire(server, scene) -> None:
+    """Boxes 1 and 2 touch; moved 2 cm forward, box 2's face stands 3 cm before box 1's, a step the
+    judge can see (at the scene's 1 cm the seam term counts the boundary as barely supported, and the
+    objects-target SGS-Net scores the merge within 0.003 of the truth)."""
     frame, gt, _ = scene
-    merged = np.where(gt == 2, 1, gt).astype(np.uint16)  # boxes 1 and 2 touch
+    depth = frame.depth.copy()
+    depth[gt == 2] -= 0.02
+    frame = Frame(frame.rgb, depth=depth, intrinsics=frame.intrinsics)
+    merged = np.where(gt == 2, 1, gt).astype(np.uint16)
     with RestClient(server.http_url) as rest:
         good = rest.score(labels=gt, **frame_kw(frame)).score
         bad = rest.score(labels=merged, **frame_kw(frame)).score
-    assert good > bad, (good, bad)
+    assert good > bad + 0.05, (good, bad)
 
 
 def test_wrong_labels_size_is_refused_naming_the_field(server, scene) -> None:

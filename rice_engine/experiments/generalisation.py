@@ -45,8 +45,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # every margin of the shipped rules doubled (adds as the checkpoint's): for weights whose SGS-Net
     # regresses the object-normalised target (rice train --score-target objects), whose parent-child
     # differences are about twice the paper target's on synthetic candidate trees (median |Δ| 0.050
-    # against 0.022)
-    "margins-x2": {"margin": 0.1, "merge_margin": 0.2, "delete_margin": 0.1},
+    # against 0.022); measured in session 15 at the merge margin of then (0.1 → 0.2), now 0.2 → 0.4
+    "margins-x2": {"margin": 0.1, "merge_margin": 0.4, "delete_margin": 0.1},
     # SGS-Net's score taken down by the segmentation's unsupported seams (boundary_evidence.unsupported_seams):
     # 2, 4 and 8 logit units per unit of unsupported seam per mask (rice_v1 ships 4 since session 16;
     # no-seams: SGS-Net alone, the rules before)
@@ -55,6 +55,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "shipped+seams4": {"seam_weight": 4.0},
     "shipped+seams8": {"seam_weight": 8.0},
     "shipped+surface+seams4": {"min_cut_step": 0.01, "seam_weight": 4.0},  # for weights whose folds take the check
+    "shipped+merges0.2+seams4": {"merge_margin": 0.2, "seam_weight": 4.0},  # for weights whose folds take merge margin 0.2
     "paper": {**_PAPER, "min_cut_step": 0.0},  # the paper's rule, never fitted here
     "paper+surface+adds": {**_PAPER, "add_margin": 0.0, "min_cut_step": 0.01},  # ... with adds on the estimate
 }

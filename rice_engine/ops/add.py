@@ -15,25 +15,37 @@ Decisions:
   nearest component, so a candidate never overlaps an existing mask or leaves F, and two
   blobs the erosion separated stay two candidates. Without growing back every candidate would
   lose its rim, which costs overlap and boundary F for no gain.
+* **Seen by the depth sensor.** A candidate with depth on fewer than ``MIN_SEEN`` (10 %) of its
+  pixels is not proposed: such a region is a hole in the depth image, most often the shadow the
+  sensor casts beside an object's edge, which a foreground reaching past the objects covers (on a
+  real frame, a 379-px gap between two objects with depth on 6 % of it was added as an object by
+  weights trained to the objects target). On the held-out synthetic splits 0.5–2.9 % of the true
+  objects have less depth than that (none of 260 on the real validation frames, whose least-seen
+  object has 44 %); a depth-free region can still be found by the initial method and kept.
 """
 
 from __future__ import annotations
+
+from typing import Optional
 
 import cv2
 import numpy as np
 from scipy import ndimage
 
 MIN_WIDTH = 11  # px: the narrowest uncovered region that can seed a candidate
+MIN_SEEN = 0.1  # the least share of a candidate's pixels with depth (``seen``)
 
 
 def add_candidates(foreground: np.ndarray, labels: np.ndarray, min_size: int = 250,
-                   min_width: int = MIN_WIDTH) -> list[np.ndarray]:
+                   min_width: int = MIN_WIDTH, seen: Optional[np.ndarray] = None,
+                   min_seen: float = MIN_SEEN) -> list[np.ndarray]:
     """bool[H, W] candidate masks from foreground bool[H, W] and labels uint16[H, W] (0 = uncovered).
 
     A candidate is a part of ``foreground & (labels == 0)`` that is at least ``min_width`` px
     wide somewhere (a ``min_width``² square fits in it) and holds more than ``min_size`` px.
     Candidates are in raster order of their first pixel; they are pairwise disjoint and lie in
-    ``foreground & (labels == 0)``. ``min_width`` ≤ 1: no width test.
+    ``foreground & (labels == 0)``. ``min_width`` ≤ 1: no width test. With ``seen`` (bool[H, W]: the
+    pixels with depth) a candidate needs depth on at least ``min_seen`` of its pixels.
     """
     erosion = max(int(min_width) - 1, 0) // 2
     foreground = np.asarray(foreground, dtype=bool)
@@ -68,4 +80,11 @@ def add_candidates(foreground: np.ndarray, labels: np.ndarray, min_size: int = 2
             _, (ir, ic) = ndimage.distance_transform_edt(~seeds, return_indices=True)
             sub[grow] = sub[ir[grow], ic[grow]]
     sizes = np.bincount(comp.ravel(), minlength=keep.size + 1)
-    return [comp == i for i in range(1, keep.size + 1) if sizes[i] > min_size]
+    ok = sizes > min_size
+    if seen is not None:
+        seen = np.asarray(seen, dtype=bool)
+        if seen.shape != labels.shape:
+            raise ValueError(f"seen {seen.shape} must be the shape of labels {labels.shape}")
+        with_depth = np.bincount(comp[seen], minlength=keep.size + 1)
+        ok &= with_depth >= min_seen * sizes
+    return [comp == i for i in range(1, keep.size + 1) if ok[i]]

@@ -252,7 +252,8 @@ class OpContext:
         hit = self.add_cache.get(key)
         if hit is None:
             cands = [m for m in (Mask.from_full(c, "add") for c in
-                                 add_candidates(self.foreground, g.labels, self.params.min_size)) if m is not None]
+                                 add_candidates(self.foreground, g.labels, self.params.min_size,
+                                                seen=self.enc.valid)) if m is not None]
             hit = self.add_cache[key] = (cands, g.replace(list(g.masks) + cands) if cands else g)
         return hit
 
