@@ -512,8 +512,9 @@ class MissedRegion:
 class ScoreResult:
     """``Refiner.assess``: SGS-Net's estimate of a segmentation's quality, with per-object detail.
 
-    ``score`` estimates 0.8·F + 0.2·F@.75 of the segmentation against the unknown ground truth
-    (what SGS-Net regresses), in [0, 1]. ``objects`` lists every input id in increasing order;
+    ``score`` estimates the segmentation's quality against the unknown ground truth (what SGS-Net
+    regresses, ``meta.score_target``: 0.5·Fn + 0.5·Fn@.75 for the shipped weights, the paper's
+    0.8·F + 0.2·F@.75 otherwise), in [0, 1]. ``objects`` lists every input id in increasing order;
     masks smaller than ``min_size`` carry ``keep=None`` and are left out of the scored graph (their
     pixels count as background). ``missed`` are the Add op's candidates (only with a given or
     estimated foreground), painted 1..M in ``missed_labels`` (uint16 H×W, 0 elsewhere).

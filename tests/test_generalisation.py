@@ -166,6 +166,13 @@ def test_run_on_real_weights_is_resumable_and_reported(tmp_path):
     with pytest.raises(AssertionError):
         G.run_generalisation(NoRefine(), frames, "boxes", replace(base), presets=("shipped", "paper+surface"),
                              methods=methods, cache=cache)
+    # a record made under another engine rule (here: before the Add op's depth rule, model = the bare version)
+    stale = tmp_path / "stale.jsonl"
+    stale.write_text("".join(json.dumps({**json.loads(x), "model": refiner.version}) + "\n" for x in lines))
+    assert json.loads(lines[0])["model"] == G.model_key(refiner) != refiner.version
+    with pytest.raises(AssertionError, match="refined although cached"):
+        G.run_generalisation(NoRefine(), frames, "boxes", base, presets=("shipped", "paper"), methods=methods,
+                             cache=stale)
 
 
 def test_update_checkpoint_meta_changes_the_rule_and_nothing_else(tmp_path):

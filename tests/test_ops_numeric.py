@@ -391,7 +391,7 @@ def test_add_candidates_ignore_the_ring_of_a_foreground_that_reaches_past_the_ma
 
 def test_add_candidates_need_depth_on_a_tenth_of_their_pixels():
     """A hole in the depth image (a sensor shadow beside an object) is no object: with ``seen`` a
-    candidate needs depth on MIN_SEEN of its pixels; one just above it is kept, one just below dropped."""
+    candidate needs depth on MIN_SEEN of its pixels; one exactly at it is kept, one pixel less dropped."""
     from rice_engine.ops.add import MIN_SEEN
 
     H, W = 120, 160
@@ -404,13 +404,18 @@ def test_add_candidates_need_depth_on_a_tenth_of_their_pixels():
     assert [iou(c, seen_obj) for c in add_candidates(fg, labels, 250, seen=seen)] == [1.0]
     assert len(add_candidates(fg, labels, 250)) == 2  # without the depth: both
     ys, xs = np.nonzero(shadow)
-    k = int(np.ceil(MIN_SEEN * shadow.sum()))
-    seen[ys[:k], xs[:k]] = True  # depth on just MIN_SEEN of the shadow: kept
+    k = next(n for n in range(shadow.sum() + 1) if n >= MIN_SEEN * shadow.sum())  # the fewest pixels the rule keeps
+    seen[ys[:k], xs[:k]] = True  # depth on the least share the rule keeps: kept
     assert len(add_candidates(fg, labels, 250, seen=seen)) == 2
     seen[ys[k - 1], xs[k - 1]] = False  # one pixel less: dropped
     assert len(add_candidates(fg, labels, 250, seen=seen)) == 1
+    for bad in (seen[:-1], seen.astype(np.float32)):  # wrong shape; depth values instead of a mask
+        with pytest.raises(ValueError):
+            add_candidates(fg, labels, 250, seen=bad)
+        with pytest.raises(ValueError):  # checked even when there is no candidate
+            add_candidates(np.zeros_like(fg), labels, 250, seen=bad)
     with pytest.raises(ValueError):
-        add_candidates(fg, labels, 250, seen=seen[:-1])
+        add_candidates(fg, labels, 250, seen=seen, min_seen=1.5)
 
 
 def test_add_candidates_keeps_bridged_blobs_apart():

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from ..data.perturb import OVER_SEGMENTING, UNDER_SEGMENTING
 from ..metrics import frame_metrics
+from ..ops.add import MIN_SEEN
 from ..types import THRESHOLD_FALLBACK, RefineParams
 from .frames import engine_view, frame_foreground, initial_segmentation
 
@@ -41,7 +42,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "shipped+surface": {"min_cut_step": 0.01},  # the checkpoint's rules with the surface check
     "shipped+merges": {"merge_margin": 0.05},  # the checkpoint's rules, merges judged like splits (not 0.2)
     "shipped+merges0.1": {"merge_margin": 0.1},  # ... merges at half the checkpoint's merge margin
-    "shipped+merges0.2": {"merge_margin": 0.2},  # the merge margin shipped before 2026-12-20
+    "shipped+merges0.2": {"merge_margin": 0.2},  # the merge margin of 2026-12-20 (before session 10) and of session 17
     # every margin of the shipped rules doubled (adds as the checkpoint's): for weights whose SGS-Net
     # regresses the object-normalised target (rice train --score-target objects), whose parent-child
     # differences are about twice the paper target's on synthetic candidate trees (median |Δ| 0.050
@@ -83,9 +84,9 @@ class Record:
     splits: int = 0
     splits_right: int = 0
     rules: str = ""  # the preset's overrides (JSON) when the record was made: a changed preset is run again
-    # the checkpoint that made it (Refiner.version: name@content digest; its meta holds the shipped rules), so
-    # that other weights, or the same weights with recalibrated rules, run again ("": made before 2026-12-24,
-    # session 16, never reused)
+    # the checkpoint that made it and the engine's own rules (``model_key``: Refiner.version, name@content digest,
+    # whose meta holds the shipped rules, and ENGINE_RULES), so that other weights, the same weights with
+    # recalibrated rules, or another engine rule run again ("": made before 2026-12-24, session 16, never reused)
     model: str = ""
 
     def key(self) -> tuple:
@@ -140,9 +141,19 @@ def path_op_audit(tree, best: int, gt: np.ndarray) -> dict[str, int]:
     return out
 
 
-def _current(r: Record, version: str) -> bool:
-    """A cached record of the preset as it is now, made by the checkpoint ``version``."""
-    return r.rules == rules_of(r.preset) and r.model == version
+# rules that live in the engine's code, not in a preset or the checkpoint's meta; the model key of a record carries
+# them, so a record made under other ones is not reused (records of before 2026-12-25, session 17, lack them)
+ENGINE_RULES = f"add_min_seen={MIN_SEEN}"
+
+
+def model_key(refiner) -> str:
+    """What a record's ``model`` holds: the checkpoint (``Refiner.version``) and ``ENGINE_RULES``."""
+    return f"{refiner.version}|{ENGINE_RULES}"
+
+
+def _current(r: Record, model: str) -> bool:
+    """A cached record of the preset as it is now, made under ``model`` (``model_key``)."""
+    return r.rules == rules_of(r.preset) and r.model == model
 
 
 def _read_cache(cache: Optional[Path]) -> list[Record]:
@@ -165,10 +176,10 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
     # every other frame first, so that an interrupted run has all presets on the same half of the frames
     todo = [(p, m, f, i) for parity in (0, 1) for p in presets for m in methods for f in foregrounds
             for i in range(parity, len(frames), 2)
-            if (dataset, frames[i][0], p, m, f, rules_of(p), refiner.version) not in done]
+            if (dataset, frames[i][0], p, m, f, rules_of(p), model_key(refiner)) not in done]
     initials: dict[tuple[str, int], np.ndarray] = {}
     out = [r for r in done.values() if r.dataset == dataset and r.preset in presets and r.method in methods
-           and r.foreground in foregrounds and _current(r, refiner.version)]
+           and r.foreground in foregrounds and _current(r, model_key(refiner))]
     try:
         for p, m, f, i in tqdm(todo, desc=f"generalisation {dataset}", unit="refine", disable=not todo):
             name, frame, gt = frames[i]
@@ -180,7 +191,7 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
             best = res.tree.best(params.use_sgs)
             rec = Record(dataset, group_of(name), name, p, m, f, float(frame_metrics(init, gt)["Fn@.75"]),
                          float(frame_metrics(res.labels, gt)["Fn@.75"]), **path_op_audit(res.tree, best, gt),
-                         rules=rules_of(p), model=refiner.version)
+                         rules=rules_of(p), model=model_key(refiner))
             out.append(rec)
             if sink is not None:
                 sink.write(json.dumps(rec.__dict__) + "\n")
@@ -316,12 +327,12 @@ def run_generalisation(refiner, frames, dataset: str, base: RefineParams, *, hol
     if run:
         recs = run_records(refiner, frames, dataset, presets, methods, FOREGROUNDS, base, cache)
     else:
-        recs = [r for r in _read_cache(cache) if r.dataset == dataset and _current(r, refiner.version)]
+        recs = [r for r in _read_cache(cache) if r.dataset == dataset and _current(r, model_key(refiner))]
     recs = complete([r for r in recs if r.preset in presets and r.method in methods], presets)
     hold: list[Record] = []
     for name, fr in holdouts:
         got = (run_records(refiner, fr, name, presets, HOLDOUT_METHODS, FOREGROUNDS, base, cache) if run
-               else [r for r in _read_cache(cache) if r.dataset == name and _current(r, refiner.version)])
+               else [r for r in _read_cache(cache) if r.dataset == name and _current(r, model_key(refiner))])
         hold += complete([r for r in got if r.preset in presets and r.method in HOLDOUT_METHODS], presets)
     folds = lovo(recs, presets, hold)
     per_fold = [headline(f["table"]) for f in folds["folds"]]

@@ -52,6 +52,13 @@ def add_candidates(foreground: np.ndarray, labels: np.ndarray, min_size: int = 2
     labels = np.asarray(labels)
     if foreground.shape != labels.shape or foreground.ndim != 2:
         raise ValueError(f"foreground {foreground.shape} and labels {labels.shape} must be the same 2-D shape")
+    if seen is not None:
+        seen = np.asarray(seen)
+        if seen.dtype != bool or seen.shape != labels.shape:
+            raise ValueError(f"seen must be a bool array of the shape of labels {labels.shape}, "
+                             f"got {seen.dtype} {seen.shape}")
+        if not 0.0 <= min_seen <= 1.0:
+            raise ValueError(f"min_seen must be in [0, 1], got {min_seen}")
     residual = foreground & (labels == 0)
     seed = residual.view(np.uint8)
     if erosion > 0:
@@ -82,9 +89,6 @@ def add_candidates(foreground: np.ndarray, labels: np.ndarray, min_size: int = 2
     sizes = np.bincount(comp.ravel(), minlength=keep.size + 1)
     ok = sizes > min_size
     if seen is not None:
-        seen = np.asarray(seen, dtype=bool)
-        if seen.shape != labels.shape:
-            raise ValueError(f"seen {seen.shape} must be the shape of labels {labels.shape}")
         with_depth = np.bincount(comp[seen], minlength=keep.size + 1)
         ok &= with_depth >= min_seen * sizes
     return [comp == i for i in range(1, keep.size + 1) if ok[i]]

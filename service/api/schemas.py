@@ -74,11 +74,14 @@ class ScoreResponseJSON(BaseModel):
     model_version: str
     width: int
     height: int
-    score: float = Field(description="SGS-Net's estimate of 0.8·F + 0.2·F@.75 against the unknown truth, in [0, 1], "
-                               "less the checkpoint's seam term (the score the search compares)")
+    score: float = Field(description="SGS-Net's estimate of the labels' quality against the unknown truth, in [0, 1] "
+                               "(its training target: 0.5·Fn + 0.5·Fn@.75 for the shipped weights, "
+                               "0.8·F + 0.2·F@.75 for the paper's), less the checkpoint's seam term "
+                               "(the score the search compares)")
     num_objects: int
     objects: list[ScoredObjectOut] = Field(description="every id of the labels, in increasing order")
-    missed: list[MissedOut] = Field(description="foreground no mask covers (the Add operation's candidates)")
+    missed: list[MissedOut] = Field(description="foreground no mask covers (the Add operation's candidates: "
+                                    "at least 11 px wide, with depth on 10 % of their pixels)")
     missed_labels: ImageOut = Field(description="uint16 PNG: missed region i painted i, 0 elsewhere")
     timings: dict[str, float] = Field(description=TIMINGS_DOC)
     notes: list[str]

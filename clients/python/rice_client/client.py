@@ -56,7 +56,7 @@ class ScoreOutput:
     """The answer of ``/v1/score`` / ``Score``."""
 
     request_id: str
-    score: float  # SGS-Net's estimate of 0.8·F + 0.2·F@.75, in [0, 1]
+    score: float  # SGS-Net's estimate of the labels' quality (its training target), in [0, 1]
     objects: list[dict[str, Any]] = field(default_factory=list)  # id, area, bbox, keep (None: not scored)
     missed: list[dict[str, Any]] = field(default_factory=list)  # id, area, bbox, keep
     missed_labels: Optional[np.ndarray] = None  # uint16 H×W, missed region i painted i
