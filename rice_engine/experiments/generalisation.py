@@ -172,14 +172,15 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
                 seed: int = 0) -> list[Record]:
     """Every (preset, method, foreground, frame) once; records already in ``cache`` are reused."""
     done = {r.key(): r for r in _read_cache(cache)}
+    model = model_key(refiner)
     sink = cache.open("a") if cache is not None else None
     # every other frame first, so that an interrupted run has all presets on the same half of the frames
     todo = [(p, m, f, i) for parity in (0, 1) for p in presets for m in methods for f in foregrounds
             for i in range(parity, len(frames), 2)
-            if (dataset, frames[i][0], p, m, f, rules_of(p), model_key(refiner)) not in done]
+            if (dataset, frames[i][0], p, m, f, rules_of(p), model) not in done]
     initials: dict[tuple[str, int], np.ndarray] = {}
     out = [r for r in done.values() if r.dataset == dataset and r.preset in presets and r.method in methods
-           and r.foreground in foregrounds and _current(r, model_key(refiner))]
+           and r.foreground in foregrounds and _current(r, model)]
     try:
         for p, m, f, i in tqdm(todo, desc=f"generalisation {dataset}", unit="refine", disable=not todo):
             name, frame, gt = frames[i]
@@ -191,7 +192,7 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
             best = res.tree.best(params.use_sgs)
             rec = Record(dataset, group_of(name), name, p, m, f, float(frame_metrics(init, gt)["Fn@.75"]),
                          float(frame_metrics(res.labels, gt)["Fn@.75"]), **path_op_audit(res.tree, best, gt),
-                         rules=rules_of(p), model=model_key(refiner))
+                         rules=rules_of(p), model=model)
             out.append(rec)
             if sink is not None:
                 sink.write(json.dumps(rec.__dict__) + "\n")
@@ -326,13 +327,15 @@ def run_generalisation(refiner, frames, dataset: str, base: RefineParams, *, hol
     run in progress), restricted to the runs every preset has."""
     if run:
         recs = run_records(refiner, frames, dataset, presets, methods, FOREGROUNDS, base, cache)
-    else:
-        recs = [r for r in _read_cache(cache) if r.dataset == dataset and _current(r, model_key(refiner))]
+    else:  # the cache read once, its current records of every dataset
+        model = model_key(refiner)
+        cached = [r for r in _read_cache(cache) if _current(r, model)]
+        recs = [r for r in cached if r.dataset == dataset]
     recs = complete([r for r in recs if r.preset in presets and r.method in methods], presets)
     hold: list[Record] = []
     for name, fr in holdouts:
         got = (run_records(refiner, fr, name, presets, HOLDOUT_METHODS, FOREGROUNDS, base, cache) if run
-               else [r for r in _read_cache(cache) if r.dataset == name and _current(r, model_key(refiner))])
+               else [r for r in cached if r.dataset == name])
         hold += complete([r for r in got if r.preset in presets and r.method in HOLDOUT_METHODS], presets)
     folds = lovo(recs, presets, hold)
     per_fold = [headline(f["table"]) for f in folds["folds"]]

@@ -19,7 +19,7 @@ Decisions:
   pixels is not proposed: such a region is a hole in the depth image, most often the shadow the
   sensor casts beside an object's edge, which a foreground reaching past the objects covers (on a
   real frame, a 379-px gap between two objects with depth on 6 % of it was added as an object by
-  weights trained to the objects target). On the held-out synthetic splits 0.5–2.9 % of the true
+  weights trained to the objects target). On the held-out synthetic splits 0–2.9 % of the true
   objects have less depth than that (none of 260 on the real validation frames, whose least-seen
   object has 44 %); a depth-free region can still be found by the initial method and kept.
 """
