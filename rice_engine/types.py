@@ -329,6 +329,10 @@ class RefineParams:
                                           "per unit of unsupported seams per mask: boundaries between touching "
                                           "masks with no depth step or crease along them (0 = SGS-Net alone)",
                                           lo=0, hi=100, source="checkpoint", fallback=0.0, operating_point=True)
+    # a hole in the depth image (a sensor's shadow beside an object) is no object (ops.add.MIN_SEEN)
+    add_min_seen: float = _param(0.1, "float", "Add candidates need depth on at least this share of their pixels "
+                                 "(0 = off: regions the depth sensor does not see, such as black or transparent "
+                                 "objects, can be added too)", lo=0, hi=1, source="engine", operating_point=True)
     # with more than one, each split child draws one of the mask's cuts
     split_pool: int = _param(1, "int", "alternative cuts kept per mask (1: SplitNet's best cut only, the paper); "
                              "more lets the tree's leaves disagree about a cut", lo=1, hi=5, source="engine",

@@ -178,15 +178,25 @@ def test_add_offers_no_region_without_depth(refiner):
     initial = np.where(gt == 3, 0, gt)
     g = SegGraph.from_labels(initial, SMALL["min_size"])
     found = []
-    for depth_gone in (False, True):
+    for depth_gone, min_seen in ((False, None), (True, None), (True, 0.0)):
         depth = frame.depth.copy()
         if depth_gone:
             depth[gt == 3] = 0
         f = Frame(frame.rgb, depth=depth, intrinsics=frame.intrinsics)
         enc = FrameEncoder(refiner.nets, f.rgb, f.point_cloud(), device=torch.device("cpu"))
-        ctx = OpContext(enc, RefineParams(seed=0, **SMALL), gt > 0)
+        rule = {} if min_seen is None else {"add_min_seen": min_seen}
+        ctx = OpContext(enc, RefineParams(seed=0, **SMALL, **rule), gt > 0)
         found.append(len(ctx.add_proposals(g, enc.new_scope()).scores))
-    assert found == [1, 0]
+    assert found == [1, 0, 1], "add_min_seen 0 turns the rule off: the unseen box is offered again"
+
+
+def test_add_min_seen_defaults_to_the_add_rule_and_is_range_checked():
+    from rice_engine.ops.add import MIN_SEEN
+
+    assert RefineParams().add_min_seen == MIN_SEEN
+    for bad in (-0.1, 1.5):
+        with pytest.raises(InputError, match="add_min_seen"):
+            RefineParams(add_min_seen=bad)
 
 
 def test_graphs_the_search_will_not_expand_get_no_split_maps_and_the_same_score(refiner, scene):

@@ -173,6 +173,10 @@ def test_run_on_real_weights_is_resumable_and_reported(tmp_path):
     with pytest.raises(AssertionError, match="refined although cached"):
         G.run_generalisation(NoRefine(), frames, "boxes", base, presets=("shipped", "paper"), methods=methods,
                              cache=stale)
+    # the same checkpoint run with the depth rule off (rice eval --add-min-seen 0) reuses nothing either
+    with pytest.raises(AssertionError, match="refined although cached"):
+        G.run_generalisation(NoRefine(), frames, "boxes", replace(base, add_min_seen=0.0), presets=("shipped", "paper"),
+                             methods=methods, cache=cache)
 
 
 def test_update_checkpoint_meta_changes_the_rule_and_nothing_else(tmp_path):

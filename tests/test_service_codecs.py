@@ -136,13 +136,13 @@ def test_a_refine_without_initial_decodes_to_a_job_the_worker_segments() -> None
 
 def test_acceptance_rules_reach_refine_params_from_json_and_protobuf() -> None:
     """tree.margin / add_margin / merge_margin / delete_margin / min_cut_step: unset stays None (the checkpoint's value), a value (0 too) arrives;
-    split_pool and foreground_gate: unset is the engine's default."""
+    split_pool, foreground_gate and add_min_seen: unset is the engine's default."""
     from rice_client import build_request
     from service.pipeline.proto import request_parts
 
     rules = {"margin": -0.25, "add_margin": 0.5, "merge_margin": 0.0, "delete_margin": 0.75, "min_cut_step": 0.0,
-             "split_pool": 3, "foreground_gate": 0.0}
-    unset = {"split_pool": 1, "foreground_gate": 0.5}
+             "split_pool": 3, "foreground_gate": 0.0, "add_min_seen": 0.0}
+    unset = {"split_pool": 1, "foreground_gate": 0.5, "add_min_seen": 0.1}
     for opts in ({"tree": rules}, {"tree": {"margin": 0.1}}, {}):
         rest = decode(opts=opts).params
         msg = build_request({k: bytes(v.data) for k, v in blobs().items()}, {**OPTS, **opts})
@@ -155,7 +155,7 @@ def test_acceptance_rules_reach_refine_params_from_json_and_protobuf() -> None:
                          ("delete_margin", "high"), ("min_cut_step", -0.001),
                          ("min_cut_step", 1.5), ("margin", "high"), ("add_margin", True), ("min_cut_step", float("inf")),
                          ("split_pool", 0), ("split_pool", 6), ("split_pool", 1.5), ("foreground_gate", -0.1),
-                         ("foreground_gate", 1.5)):
+                         ("foreground_gate", 1.5), ("add_min_seen", -0.5), ("add_min_seen", 2)):
         e = refused(f"params.tree.{field}", opts={"tree": {field: value}})
         assert e.reason and e.message.startswith(f"params.tree.{field}: "), e.message
     refused("tree.margin", opts={"tree": {"margin": 9}}, prefix="")

@@ -283,6 +283,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--foreground-gate", type=float, default=RefineParams.foreground_gate,
                    help="with --foreground labels: initial masks with less than this share in the foreground are "
                         f"dropped as background (default {RefineParams.foreground_gate}; 0 = off)")
+    g.add_argument("--add-min-seen", type=float, default=RefineParams.add_min_seen,
+                   help="Add candidates need depth on this share of their pixels (default "
+                        f"{RefineParams.add_min_seen}; 0 = off)")
     g.add_argument("--holdout", default="", metavar="DIR[,DIR...]",
                    help="generalisation: held-out synthetic splits run with the same presets and reported beside")
     g.add_argument("--holdout-limit", type=int, default=None, metavar="N",
@@ -334,7 +337,8 @@ def _run_experiments(args: argparse.Namespace) -> int:
                                               merge_margin=args.merge_margin, delete_margin=args.delete_margin,
                                               min_cut_step=args.min_cut_step, seam_weight=args.seam_weight,
                                               split_pool=args.split_pool,
-                                              foreground_gate=args.foreground_gate))
+                                              foreground_gate=args.foreground_gate,
+                                              add_min_seen=args.add_min_seen))
     md = markdown(out)
     print(md)
     if args.json is not None:

@@ -27,7 +27,6 @@ from tqdm import tqdm
 
 from ..data.perturb import OVER_SEGMENTING, UNDER_SEGMENTING
 from ..metrics import frame_metrics
-from ..ops.add import MIN_SEEN
 from ..types import THRESHOLD_FALLBACK, RefineParams
 from .frames import engine_view, frame_foreground, initial_segmentation
 
@@ -141,14 +140,16 @@ def path_op_audit(tree, best: int, gt: np.ndarray) -> dict[str, int]:
     return out
 
 
-# rules that live in the engine's code, not in a preset or the checkpoint's meta; the model key of a record carries
-# them, so a record made under other ones is not reused (records of before 2026-12-25, session 17, lack them)
-ENGINE_RULES = f"add_min_seen={MIN_SEEN}"
+# rules whose defaults live in the engine, not in a preset or the checkpoint's meta; the model key of a record carries
+# their values, so a record made under other ones is not reused (records of before 2026-12-25, session 17, lack them)
+ENGINE_RULES = ("add_min_seen",)
 
 
-def model_key(refiner) -> str:
-    """What a record's ``model`` holds: the checkpoint (``Refiner.version``) and ``ENGINE_RULES``."""
-    return f"{refiner.version}|{ENGINE_RULES}"
+def model_key(refiner, base: Optional[RefineParams] = None) -> str:
+    """What a record's ``model`` holds: the checkpoint (``Refiner.version``) and the values of
+    ``ENGINE_RULES`` in ``base`` (default: the engine's defaults)."""
+    base = RefineParams() if base is None else base
+    return "|".join([refiner.version, *(f"{k}={getattr(base, k)}" for k in ENGINE_RULES)])
 
 
 def _current(r: Record, model: str) -> bool:
@@ -172,7 +173,7 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
                 seed: int = 0) -> list[Record]:
     """Every (preset, method, foreground, frame) once; records already in ``cache`` are reused."""
     done = {r.key(): r for r in _read_cache(cache)}
-    model = model_key(refiner)
+    model = model_key(refiner, base)
     sink = cache.open("a") if cache is not None else None
     # every other frame first, so that an interrupted run has all presets on the same half of the frames
     todo = [(p, m, f, i) for parity in (0, 1) for p in presets for m in methods for f in foregrounds
@@ -328,7 +329,7 @@ def run_generalisation(refiner, frames, dataset: str, base: RefineParams, *, hol
     if run:
         recs = run_records(refiner, frames, dataset, presets, methods, FOREGROUNDS, base, cache)
     else:  # the cache read once, its current records of every dataset
-        model = model_key(refiner)
+        model = model_key(refiner, base)
         cached = [r for r in _read_cache(cache) if _current(r, model)]
         recs = [r for r in cached if r.dataset == dataset]
     recs = complete([r for r in recs if r.preset in presets and r.method in methods], presets)

@@ -33,7 +33,7 @@ import numpy as np
 from scipy import ndimage
 
 MIN_WIDTH = 11  # px: the narrowest uncovered region that can seed a candidate
-MIN_SEEN = 0.1  # the least share of a candidate's pixels with depth (``seen``)
+MIN_SEEN = 0.1  # the least share of a candidate's pixels with depth (``seen``); RefineParams.add_min_seen's default
 
 
 def add_candidates(foreground: np.ndarray, labels: np.ndarray, min_size: int = 250,

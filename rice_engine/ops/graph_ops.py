@@ -253,7 +253,7 @@ class OpContext:
         if hit is None:
             cands = [m for m in (Mask.from_full(c, "add") for c in
                                  add_candidates(self.foreground, g.labels, self.params.min_size,
-                                                seen=self.enc.valid)) if m is not None]
+                                                seen=self.enc.valid, min_seen=self.params.add_min_seen)) if m is not None]
             hit = self.add_cache[key] = (cands, g.replace(list(g.masks) + cands) if cands else g)
         return hit
 
