@@ -19,6 +19,10 @@ and summarises it per mask (a node) and per touching pair (an edge):
 - ``BoundaryEvidence.unsupported_seams``: how much of a segmentation's seams (boundaries between
   touching masks) no surface evidence supports, per mask: the seam term the search may weigh
   beside SGS-Net's score (``RefineParams.seam_weight``);
+- ``BoundaryEvidence.unsupported_outlines``: how much of the masks' outlines against the uncovered
+  background no surface evidence supports, per mask: an object stands off the table or wall behind
+  it (a depth step) or meets it at a concave crease, while a false positive on a textured table is
+  a patch of the table (the outline term, ``RefineParams.outline_weight``);
 - ``BoundaryEvidence.crops``: the map under network crops, for SplitNet (``cfg.split_geo``), whose
   proposals and merge seams then follow the surfaces too.
 
@@ -152,6 +156,8 @@ class BoundaryEvidence:
         self._measured: dict[tuple[bytes, bytes], tuple[float, float]] = {}
         self._measurable: Optional[np.ndarray] = None
         self._maxed: dict[int, np.ndarray] = {}  # the map max-filtered k × k, for crops (k = 1, 2, 4, 8)
+        self._rings: dict[bytes, tuple[tuple[slice, slice], np.ndarray, np.ndarray]] = {}  # mask: window, bits, ring
+        self._outlines: dict[tuple[bytes, bytes], float] = {}  # (mask, its uncovered ring): unsupported share
 
     def crops(self, boxes: list[tuple[float, float, float, float]], size: int) -> np.ndarray:
         """float32 [N, size, size]: the map under each crop ``box`` (x0, y0, x1, y1, as the networks'
@@ -204,6 +210,51 @@ class BoundaryEvidence:
                 total += (1.0 - seam_support(share, float(f[2]))) * measured * min(float(f[3]), 1.0)
         return total / len(g.masks)
 
+    def unsupported_outlines(self, g) -> float:
+        """Σ (1 − support) × measured over the masks of ``g`` (a ``SegGraph``), over their number. A mask's
+        outline here is the boundary band it shares with the uncovered pixels of ``g`` (``BAND_PX`` deep on
+        both sides; boundaries with other masks are seams, ``unsupported_seams``); measured: the share of
+        that band where the map can see a boundary (as ``measured_share``); support: ``seam_support`` of
+        the share of the measured part with evidence above 0.5. An object meets the background at a depth
+        step or a crease along much of its outline (0 for it, or where there is no depth to tell); a blob
+        on a flat textured table has neither (close to 1)."""
+        if not g.masks:
+            return 0.0
+        labels = g.labels
+        return sum(self._outline(m, labels) for m in g.masks) / len(g.masks)
+
+    def _outline(self, m: Mask, labels: np.ndarray) -> float:
+        ring = self._rings.get(m.key)
+        if ring is None:
+            win = _window(self.hw, m.box, BAND_PX + 1)
+            bits = _paste(m, win)
+            ring = self._rings[m.key] = (win, bits.astype(bool), (cv2.dilate(bits, _kernel(BAND_PX)) > 0) & ~bits.astype(bool))
+        win, bits, around = ring
+        out = around & (labels[win] == 0)
+        key = (m.key, np.packbits(out).tobytes())
+        hit = self._outlines.get(key)
+        if hit is None:
+            hit = 0.0
+            if out.any():
+                band = out | (bits & (cv2.dilate(out.view(np.uint8), _kernel(BAND_PX)) > 0))
+                seen = band & self.measurable[win]
+                n_seen = int(np.count_nonzero(seen))
+                if n_seen:
+                    share = float(np.count_nonzero(self.map[win][seen] > 0.5)) / n_seen
+                    hit = (1.0 - seam_support(share, 0.0)) * n_seen / int(np.count_nonzero(band))
+            self._outlines[key] = hit
+        return hit
+
+    @property
+    def measurable(self) -> np.ndarray:
+        """bool H×W: depth on every point within ``MEASURE_PX`` (none beyond the image): where the map can
+        see a boundary."""
+        if self._measurable is None:
+            size = 2 * MEASURE_PX + 1
+            self._measurable = cv2.erode(self.valid.astype(np.uint8), np.ones((size, size), np.uint8),
+                                         borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+        return self._measurable
+
     def measured_share(self, a: Mask, b: Mask) -> float:
         """The share of the boundary band ``a`` and ``b`` share where the map can see a boundary: depth on
         every point within ``MEASURE_PX`` (the normals' smoothing and the crease offset; none beyond the
@@ -241,12 +292,8 @@ class BoundaryEvidence:
         self._measured[k] = (0.0, 0.0)
         if not band.any():
             return out  # neighbours within the graph's edge distance that do not touch
-        if self._measurable is None:  # depth on every point within MEASURE_PX, and none beyond the image
-            size = 2 * MEASURE_PX + 1
-            self._measurable = cv2.erode(self.valid.astype(np.uint8), np.ones((size, size), np.uint8),
-                                         borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
         g = self.map[win]
-        seen = band & self._measurable[win]
+        seen = band & self.measurable[win]
         n_seen = int(np.count_nonzero(seen))
         self._measured[k] = (n_seen / int(band.sum()),
                              float(np.count_nonzero(g[seen] > 0.5)) / n_seen if n_seen else 0.0)

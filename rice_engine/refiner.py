@@ -131,6 +131,8 @@ class Refiner:
         self.default_min_cut_step = float(self.meta.get("min_cut_step", 0.0))
         # how much a segmentation's unsupported seams take from SGS-Net's score: per checkpoint; 0 = none
         self.default_seam_weight = float(self.meta.get("seam_weight", 0.0))
+        # … and their outlines against the background (boundary_evidence.unsupported_outlines); 0 = none
+        self.default_outline_weight = float(self.meta.get("outline_weight", 0.0))
         # how the tree becomes uncertainty: "leaves" (the paper: contours over the leaves),
         # "scored" (every graph SGS-Net weighed, softmax(score / temperature)) or "evidence"
         # (scored, times the SO-Nets' doubts about each mask; their doubt map in the pixel map);
@@ -507,6 +509,8 @@ class Refiner:
             params = dataclasses.replace(params, min_cut_step=self.default_min_cut_step)
         if params.seam_weight is None:
             params = dataclasses.replace(params, seam_weight=self.default_seam_weight)
+        if params.outline_weight is None:
+            params = dataclasses.replace(params, outline_weight=self.default_outline_weight)
         return params
 
     @staticmethod

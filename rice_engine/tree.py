@@ -70,7 +70,9 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
                  expandable: bool = True) -> list[float]:
     """SGS-Net scores in [0, 1] for graphs (each encoded in its own scope in uncached mode). With
     ``params.seam_weight`` w > 0 each score is σ(logit(s) − w · u), u the graph's unsupported seams per
-    mask (``BoundaryEvidence.unsupported_seams``): surface evidence weighed beside SGS-Net.
+    mask (``BoundaryEvidence.unsupported_seams``): surface evidence weighed beside SGS-Net; with
+    ``params.outline_weight`` w' > 0 it also loses w' · the unsupported outlines per mask
+    (``BoundaryEvidence.unsupported_outlines``).
     ``expandable=False``: the search will never expand these graphs (they come from its last
     iteration), so nothing is prepared for their operations."""
     enc = ctx.enc
@@ -117,11 +119,13 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
         ng = torch.tensor(node_graph, dtype=torch.int64, device=dev)
         logit = enc.nets.sgs(v, e, ei, ng, len(graphs), **geo).cpu()
     enc.add_time("sgsnet", time.perf_counter() - t)
-    w = ctx.params.seam_weight or 0.0
-    if w > 0:
+    w, wo = ctx.params.seam_weight or 0.0, ctx.params.outline_weight or 0.0
+    if w > 0 or wo > 0:
         t = time.perf_counter()
-        u = torch.tensor([enc.evidence.unsupported_seams(g) for g in graphs], dtype=logit.dtype)
-        logit = logit - w * u
+        ev = enc.evidence
+        u = torch.tensor([(w * ev.unsupported_seams(g) if w > 0 else 0.0)
+                          + (wo * ev.unsupported_outlines(g) if wo > 0 else 0.0) for g in graphs], dtype=logit.dtype)
+        logit = logit - u
         enc.add_time("evidence", time.perf_counter() - t)
     return [float(x) for x in torch.sigmoid(logit).numpy()]
 

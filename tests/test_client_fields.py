@@ -15,7 +15,7 @@ from echo_engine import echoed
 TREE = {"iterations": 2, "branch": 4, "perturbations": 5, "threshold": 0.375, "ops": ["merge", "add"],
         "min_size": 77, "use_sgs": False, "margin": -0.125, "add_margin": 0.25, "merge_margin": 0.625,
         "delete_margin": -0.75, "min_cut_step": 0.0078125, "split_pool": 3, "foreground_gate": 0.875,
-        "seam_weight": 2.5, "add_min_seen": 0.375}
+        "seam_weight": 2.5, "add_min_seen": 0.375, "outline_weight": 1.5}
 BUDGET = {"max_nodes": 123, "max_edges": 456}
 SEED = 98765
 APIS = ["rest-multipart", "rest-protobuf", "grpc-unary", "grpc-stream"]

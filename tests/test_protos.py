@@ -81,7 +81,7 @@ def test_schema_has_the_contract() -> None:
     assert set(pb.Image.Encoding.keys()) >= {"PNG", "JPEG", "RAW"}
     assert {"dtype", "shape", "data", "encoding"} <= set(pb.Image.DESCRIPTOR.fields_by_name)
     tree = pb.TreeParams.DESCRIPTOR.fields_by_name
-    rules = ("margin", "add_margin", "merge_margin", "delete_margin", "min_cut_step", "foreground_gate", "seam_weight", "add_min_seen")
+    rules = ("margin", "add_margin", "merge_margin", "delete_margin", "min_cut_step", "foreground_gate", "seam_weight", "add_min_seen", "outline_weight")
     assert {"iterations", "branch", "perturbations", "threshold", *rules} <= set(tree)
     assert all(tree[f].has_presence for f in rules), \
         "unset = the checkpoint's (or the engine's) value"

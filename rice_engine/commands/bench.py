@@ -180,7 +180,8 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
     # implementation runs, whatever a checkpoint's calibrated margins would keep of it (with the
     # shipped ones the tree on this box scene keeps no child, and a one-graph "search" times nothing)
     ref = refiner.resolve_params(RefineParams(threshold=threshold, margin=0.0, add_margin=0.0, merge_margin=0.0,
-                                                delete_margin=0.0, min_cut_step=0.0, seam_weight=0.0))
+                                                delete_margin=0.0, min_cut_step=0.0, seam_weight=0.0,
+                                                outline_weight=0.0))
     out: dict[str, Any] = {"threshold": ref.threshold, "rules": "paper (every margin 0, no surface check, SGS-Net alone)", "machine": {"platform": platform.platform(), "processor": platform.processor(),
                                        "torch": torch.__version__, "threads": torch.get_num_threads(),
                                        "device": refiner.device, "torch_cuda": torch.version.cuda,

@@ -280,6 +280,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--seam-weight", type=float, default=None,
                    help="logit units SGS-Net's score loses per unit of unsupported seams per mask (default: the "
                         "checkpoint's; 0 = SGS-Net alone)")
+    g.add_argument("--outline-weight", type=float, default=None,
+                   help="logit units SGS-Net's score loses per unit of unsupported outline per mask (default: the "
+                        "checkpoint's; 0 = off)")
     g.add_argument("--foreground-gate", type=float, default=RefineParams.foreground_gate,
                    help="with --foreground labels: initial masks with less than this share in the foreground are "
                         f"dropped as background (default {RefineParams.foreground_gate}; 0 = off)")
@@ -336,6 +339,7 @@ def _run_experiments(args: argparse.Namespace) -> int:
                           params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
                                               merge_margin=args.merge_margin, delete_margin=args.delete_margin,
                                               min_cut_step=args.min_cut_step, seam_weight=args.seam_weight,
+                                              outline_weight=args.outline_weight,
                                               split_pool=args.split_pool,
                                               foreground_gate=args.foreground_gate,
                                               add_min_seen=args.add_min_seen))

@@ -56,6 +56,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "shipped+seams8": {"seam_weight": 8.0},
     "shipped+surface+seams4": {"min_cut_step": 0.01, "seam_weight": 4.0},  # for weights whose folds take the check
     "shipped+merges0.2+seams4": {"merge_margin": 0.2, "seam_weight": 4.0},  # for weights whose folds take merge margin 0.2
+    # the outline term (boundary_evidence.unsupported_outlines) at the seam term's weight: not a weight of its own
+    "shipped+outlines4": {"outline_weight": 4.0},
     "paper": {**_PAPER, "min_cut_step": 0.0},  # the paper's rule, never fitted here
     "paper+surface+adds": {**_PAPER, "add_margin": 0.0, "min_cut_step": 0.01},  # ... with adds on the estimate
 }

@@ -13,7 +13,8 @@ them) is scored beside
 The truth *wins* a pair when the search would keep it: the candidate does not score more than
 ``margin`` (``add_margin`` / ``merge_margin`` / ``delete_margin`` for those ops) above it (the tree's acceptance rule).
 It wins *strictly* when the judge scores it above the candidate (no margin: the judge, not the rule;
-the judge is SGS-Net, its score taken down by the unsupported seams when ``seam_weight`` > 0);
+the judge is SGS-Net, its score taken down by the unsupported seams when ``seam_weight`` > 0 and the
+unsupported outlines when ``outline_weight`` > 0);
 both are reported, overall, per kind and per group of frames (a video). SplitNet's
 proposals are those that pass the surface-step check (``min_cut_step``); the line splits face no
 surface-step check. Proposals that truly improve on the kept
@@ -122,6 +123,7 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
               for g, kinds in sorted(by_group.items())}
     return {"margin": p.margin_for("split"), "add_margin": p.margin_for("add"), "merge_margin": p.margin_for("merge"),
             "delete_margin": p.margin_for("delete"), "min_cut_step": p.min_cut_step, "seam_weight": p.seam_weight,
+            "outline_weight": p.outline_weight,
             "threshold": p.threshold, "foreground": foreground, "frames": len(per_frame),
             "repeats": repeats,
             "kinds": {k: {"pairs": len(v), "truth_wins": share(v),
@@ -147,9 +149,10 @@ def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:
              f"merge margin {r.get('merge_margin', r['margin']):.3f}, delete margin "
              f"{r.get('delete_margin', r['margin']):.3f}, surface step "
              f"{1000 * (r.get('min_cut_step') or 0):.0f} mm, seam weight {r.get('seam_weight') or 0:g}, "
+             f"outline weight {r.get('outline_weight') or 0:g}, "
              f"threshold {r['threshold']:.2f})", "",
              "| candidate | pairs | truth wins (the rule: within the margin) | strictly (the judge scores the truth "
-             "higher: SGS-Net, less the seam term when weighed) "
+             "higher: SGS-Net, less the seam and outline terms when weighed) "
              "| median gap of the judge's scores (candidate − truth) |", "|---|---|---|---|---|"]
 
     def pct(v: dict, key: str) -> str:

@@ -207,7 +207,7 @@ def build_options(*, intrinsics: Any = None, depth_scale: Optional[float] = None
 
     ``params``: a dict of tree / budget fields (``TREE_FIELDS``: ``iterations``, ``branch``, ``perturbations``,
     ``threshold``, ``ops``, ``min_size``, ``use_sgs``, ``margin``, ``add_margin``, ``merge_margin``,
-    ``delete_margin``, ``min_cut_step``, ``split_pool``, ``foreground_gate``, ``seam_weight``, ``add_min_seen``;
+    ``delete_margin``, ``min_cut_step``, ``split_pool``, ``foreground_gate``, ``seam_weight``, ``outline_weight``, ``add_min_seen``;
     ``BUDGET_FIELDS``: ``max_nodes``,
     ``max_edges``, ``deadline_ms``; and ``seed``), or a ``RefineParams``.
     """

@@ -63,7 +63,7 @@ class Intrinsics(_message.Message):
     def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ...) -> None: ...
 
 class TreeParams(_message.Message):
-    __slots__ = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs", "margin", "add_margin", "min_cut_step", "split_pool", "foreground_gate", "merge_margin", "delete_margin", "seam_weight", "add_min_seen")
+    __slots__ = ("iterations", "branch", "perturbations", "threshold", "ops", "min_size", "use_sgs", "margin", "add_margin", "min_cut_step", "split_pool", "foreground_gate", "merge_margin", "delete_margin", "seam_weight", "add_min_seen", "outline_weight")
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     BRANCH_FIELD_NUMBER: _ClassVar[int]
     PERTURBATIONS_FIELD_NUMBER: _ClassVar[int]
@@ -80,6 +80,7 @@ class TreeParams(_message.Message):
     DELETE_MARGIN_FIELD_NUMBER: _ClassVar[int]
     SEAM_WEIGHT_FIELD_NUMBER: _ClassVar[int]
     ADD_MIN_SEEN_FIELD_NUMBER: _ClassVar[int]
+    OUTLINE_WEIGHT_FIELD_NUMBER: _ClassVar[int]
     iterations: int
     branch: int
     perturbations: int
@@ -96,7 +97,8 @@ class TreeParams(_message.Message):
     delete_margin: float
     seam_weight: float
     add_min_seen: float
-    def __init__(self, iterations: _Optional[int] = ..., branch: _Optional[int] = ..., perturbations: _Optional[int] = ..., threshold: _Optional[float] = ..., ops: _Optional[_Iterable[str]] = ..., min_size: _Optional[int] = ..., use_sgs: _Optional[bool] = ..., margin: _Optional[float] = ..., add_margin: _Optional[float] = ..., min_cut_step: _Optional[float] = ..., split_pool: _Optional[int] = ..., foreground_gate: _Optional[float] = ..., merge_margin: _Optional[float] = ..., delete_margin: _Optional[float] = ..., seam_weight: _Optional[float] = ..., add_min_seen: _Optional[float] = ...) -> None: ...
+    outline_weight: float
+    def __init__(self, iterations: _Optional[int] = ..., branch: _Optional[int] = ..., perturbations: _Optional[int] = ..., threshold: _Optional[float] = ..., ops: _Optional[_Iterable[str]] = ..., min_size: _Optional[int] = ..., use_sgs: _Optional[bool] = ..., margin: _Optional[float] = ..., add_margin: _Optional[float] = ..., min_cut_step: _Optional[float] = ..., split_pool: _Optional[int] = ..., foreground_gate: _Optional[float] = ..., merge_margin: _Optional[float] = ..., delete_margin: _Optional[float] = ..., seam_weight: _Optional[float] = ..., add_min_seen: _Optional[float] = ..., outline_weight: _Optional[float] = ...) -> None: ...
 
 class Budget(_message.Message):
     __slots__ = ("max_nodes", "max_edges", "deadline_ms")

@@ -1,0 +1,145 @@
+"""The outline term (``RefineParams.outline_weight``): SGS-Net's score taken down, in logit units, by
+how much of the masks' outlines against the uncovered background no surface evidence supports
+(``BoundaryEvidence.unsupported_outlines``).
+
+The scenes are pinhole point clouds (tests/test_boundary_evidence.py) of a flat table: a box standing
+on it (its outline is a depth step all round) and a patch of the table itself (a false positive on a
+printed cloth: no step, no crease). The term must leave the box alone, count the patch, ignore what
+the sensor does not see and the boundaries with other masks (seams, the seam term's), take the
+score down by exactly w · u, come from the checkpoint unless the request sets it, and let the search
+delete a patch of table that SGS-Net alone keeps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rice_engine.boundary_evidence import BoundaryEvidence
+from rice_engine.graph import SegGraph
+from rice_engine.types import Frame, InputError, Intrinsics, RefineParams
+
+from test_boundary_evidence import F, H, W, cloud, flat, rect, valid_of
+
+BOX, PATCH = rect(30, 20, 80, 70), rect(40, 100, 90, 145)
+
+
+def labels_of(*masks: np.ndarray) -> np.ndarray:
+    out = np.zeros((H, W), np.int32)
+    for i, m in enumerate(masks, 1):
+        out[m] = i
+    return out
+
+
+def scene() -> np.ndarray:
+    z = flat()
+    z[BOX] = 0.70  # a box 10 cm in front of the table; the patch is the table itself
+    return z
+
+
+def evidence(z: np.ndarray) -> BoundaryEvidence:
+    return BoundaryEvidence(cloud(z), valid_of(cloud(z)))
+
+
+def test_a_box_has_a_supported_outline_and_a_patch_of_table_has_none():
+    ev = evidence(scene())
+    box = SegGraph.from_labels(labels_of(BOX), 250, 10)
+    patch = SegGraph.from_labels(labels_of(PATCH), 250, 10)
+    assert ev.unsupported_outlines(box) == 0.0
+    assert ev.unsupported_outlines(patch) > 0.9  # measured all round, no evidence anywhere
+    both = SegGraph.from_labels(labels_of(BOX, PATCH), 250, 10)
+    assert ev.unsupported_outlines(both) == pytest.approx(ev.unsupported_outlines(patch) / 2)  # per mask
+    assert ev.unsupported_outlines(SegGraph.from_labels(np.zeros((H, W), np.int32), 250, 10)) == 0.0
+
+
+def test_an_outline_without_depth_is_not_counted():
+    z = scene()
+    ring = rect(35, 95, 95, 150) & ~rect(45, 105, 85, 140)
+    z[ring] = 0.0  # no depth around the patch (a shadow, sparse depth): a missing step is no evidence
+    patch = SegGraph.from_labels(labels_of(PATCH), 250, 10)
+    assert evidence(z).unsupported_outlines(patch) == 0.0
+    z = scene()
+    z[35:95, 95:122] = 0.0  # … on the patch's left half
+    half = evidence(z).unsupported_outlines(patch)
+    assert 0.1 < half < evidence(scene()).unsupported_outlines(patch)
+
+
+def test_boundaries_with_other_masks_are_seams_not_outlines():
+    """A patch of table cut in two: each half's outline is the part against the background only, so the
+    pair counts the same outline as the whole (the cut between them is the seam term's to weigh)."""
+    ev = evidence(scene())
+    whole = SegGraph.from_labels(labels_of(PATCH), 250, 10)
+    left, right = PATCH.copy(), PATCH.copy()
+    left[:, 122:], right[:, :122] = False, False
+    halves = SegGraph.from_labels(labels_of(left, right), 250, 10)
+    assert halves.touching
+    per_mask = ev.unsupported_outlines(halves)
+    assert 0.85 < per_mask <= 1.0  # each half: measured all along its outline, no evidence
+    # a box beside the patch: the patch's side facing the box is no outline, the box's outline is a step
+    beside = SegGraph.from_labels(labels_of(BOX, rect(30, 70, 80, 110)), 250, 10)
+    assert 0.3 < ev.unsupported_outlines(beside) < 0.5
+
+
+def _scores(nets, z: np.ndarray, graphs, w: float) -> list[float]:
+    from rice_engine.encoding import FrameEncoder
+    from rice_engine.tree import score_graphs
+
+    class Ctx:
+        pass
+
+    ctx = Ctx()
+    ctx.enc = FrameEncoder(nets, np.full((H, W, 3), 128, np.uint8), cloud(z), device=torch.device("cpu"))
+    ctx.params = RefineParams(outline_weight=w, seam_weight=0.0)
+    return score_graphs(ctx, graphs, [None] * len(graphs), expandable=False)
+
+
+def test_the_term_takes_the_score_down_in_logit_units(random_nets):
+    z = scene()
+    box = SegGraph.from_labels(labels_of(BOX), 250, 10)
+    with_patch = SegGraph.from_labels(labels_of(BOX, PATCH), 250, 10)
+    u = evidence(z).unsupported_outlines(with_patch)
+    s0, s4 = _scores(random_nets, z, [with_patch, box], 0.0), _scores(random_nets, z, [with_patch, box], 4.0)
+    logit = np.log(s0[0] / (1 - s0[0]))
+    assert s4[0] == pytest.approx(1 / (1 + np.exp(-(logit - 4.0 * u))), rel=1e-4)
+    assert s4[0] < s0[0]
+    assert s4[1] == s0[1]  # the box alone: nothing taken
+
+
+def test_the_weight_comes_from_the_checkpoint_unless_the_request_sets_it(random_nets):
+    from rice_engine import Refiner
+
+    r = Refiner(random_nets, torch.device("cpu"), "meta-test", {"outline_weight": 4.0})
+    assert r.resolve_params(RefineParams()).outline_weight == 4.0
+    assert r.resolve_params(RefineParams(outline_weight=0.0)).outline_weight == 0.0  # 0 is a value
+    assert Refiner(random_nets, torch.device("cpu"), "plain").resolve_params(RefineParams()).outline_weight == 0.0
+    for bad in (-1.0, 101.0):
+        with pytest.raises(InputError, match="params.outline_weight"):
+            RefineParams(outline_weight=bad)
+
+
+def test_the_search_deletes_a_patch_of_table_that_sgsnet_alone_keeps(random_nets):
+    from rice_engine import Refiner
+
+    r = Refiner(random_nets, torch.device("cpu"), "test-random")
+    frame = Frame(np.full((H, W, 3), 128, np.uint8), depth=scene(),
+                  intrinsics=Intrinsics(fx=F, fy=F, cx=W / 2, cy=H / 2))
+    initial = labels_of(BOX, PATCH)
+    # one delete per child, every proposal tried: the children are the box alone and the patch alone
+    base = dict(ops=("delete",), threshold=0.0, margin=0.0, seed=0, seam_weight=0.0, perturbations=1, branch=4,
+                iterations=1)
+
+    def run(w: float, delete_margin: float):
+        return r.refine(frame, initial, params=RefineParams(outline_weight=w, delete_margin=delete_margin, **base),
+                        keep_tree=True)
+
+    probe = run(0.0, -1.0)  # every delete kept: what SGS-Net alone scores the root and its children
+    root = probe.tree.nodes[0].score
+    box_only = [n.score for n in probe.tree.nodes[1:] if n.op == "delete" and len(n.graph.masks) == 1
+                and n.graph.masks[0].area == int(BOX.sum())]
+    assert box_only
+    margin = max(box_only[0] - root, 0.0) + 0.05  # a margin SGS-Net's own difference does not clear
+    alone, weighed = run(0.0, margin), run(50.0, margin)
+    assert len(np.unique(alone.labels[alone.labels > 0])) == 2  # SGS-Net alone keeps the patch
+    kept = np.unique(weighed.labels[weighed.labels > 0])
+    assert len(kept) == 1 and np.array_equal(weighed.labels > 0, BOX)  # the patch deleted, the box kept
