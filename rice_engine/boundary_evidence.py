@@ -134,6 +134,12 @@ def _sides(ba: np.ndarray, bb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ba.astype(bool) & (cv2.dilate(bb, k) > 0), bb.astype(bool) & (cv2.dilate(ba, k) > 0)
 
 
+def _inner_band(bits: np.ndarray, outside: np.ndarray) -> np.ndarray:
+    """``outside`` (pixels next to the mask ``bits``) and the mask's pixels within ``BAND_PX`` of them: a
+    boundary band ``BAND_PX`` deep on both sides, as ``_sides`` makes for two masks."""
+    return outside | (bits.astype(bool) & (cv2.dilate(outside.view(np.uint8), _kernel(BAND_PX)) > 0))
+
+
 def seam_support(share: float, gap: float) -> float:
     """In [0, 1]: how well surface evidence supports a shared boundary: the larger of the share of its
     measured band with evidence above 0.5, over ``SEAM_SHARE_FULL``, and the depth gap across it (the
@@ -156,7 +162,8 @@ class BoundaryEvidence:
         self._measured: dict[tuple[bytes, bytes], tuple[float, float]] = {}
         self._measurable: Optional[np.ndarray] = None
         self._maxed: dict[int, np.ndarray] = {}  # the map max-filtered k × k, for crops (k = 1, 2, 4, 8)
-        self._rings: dict[bytes, tuple[tuple[slice, slice], np.ndarray, np.ndarray]] = {}  # mask: window, bits, ring
+        # per mask: its window, bits, the ring just outside it and the size of its whole outline band
+        self._rings: dict[bytes, tuple[tuple[slice, slice], np.ndarray, np.ndarray, int]] = {}
         self._outlines: dict[tuple[bytes, bytes], float] = {}  # (mask, its uncovered ring): unsupported share
 
     def crops(self, boxes: list[tuple[float, float, float, float]], size: int) -> np.ndarray:
@@ -213,11 +220,12 @@ class BoundaryEvidence:
     def unsupported_outlines(self, g) -> float:
         """Σ (1 − support) × measured over the masks of ``g`` (a ``SegGraph``), over their number. A mask's
         outline here is the boundary band it shares with the uncovered pixels of ``g`` (``BAND_PX`` deep on
-        both sides; boundaries with other masks are seams, ``unsupported_seams``); measured: the share of
-        that band where the map can see a boundary (as ``measured_share``); support: ``seam_support`` of
-        the share of the measured part with evidence above 0.5. An object meets the background at a depth
-        step or a crease along much of its outline (0 for it, or where there is no depth to tell); a blob
-        on a flat textured table has neither (close to 1)."""
+        both sides; boundaries with other masks are seams, ``unsupported_seams``); measured: the part of it
+        where the map can see a boundary (as ``measured_share``), as a share of the mask's whole outline band,
+        so a sliver of background between neighbours counts little; support: ``seam_support`` of the share
+        of the measured part with evidence above 0.5. An object meets the background at a depth step or a
+        crease along much of its outline (0 for it, or where there is no depth to tell); a blob on a flat
+        textured table has neither (close to 1)."""
         if not g.masks:
             return 0.0
         labels = g.labels
@@ -228,22 +236,27 @@ class BoundaryEvidence:
         if ring is None:
             win = _window(self.hw, m.box, BAND_PX + 1)
             bits = _paste(m, win)
-            ring = self._rings[m.key] = (win, bits.astype(bool), (cv2.dilate(bits, _kernel(BAND_PX)) > 0) & ~bits.astype(bool))
-        win, bits, around = ring
+            around = (cv2.dilate(bits, _kernel(BAND_PX)) > 0) & ~bits.astype(bool)
+            ring = self._rings[m.key] = (win, bits.astype(bool), around, int(np.count_nonzero(_inner_band(bits, around))))
+        win, bits, around, n_band = ring
         out = around & (labels[win] == 0)
         key = (m.key, np.packbits(out).tobytes())
         hit = self._outlines.get(key)
         if hit is None:
             hit = 0.0
             if out.any():
-                band = out | (bits & (cv2.dilate(out.view(np.uint8), _kernel(BAND_PX)) > 0))
-                seen = band & self.measurable[win]
-                n_seen = int(np.count_nonzero(seen))
+                n_seen, share = self._measure(_inner_band(bits, out), win)
                 if n_seen:
-                    share = float(np.count_nonzero(self.map[win][seen] > 0.5)) / n_seen
-                    hit = (1.0 - seam_support(share, 0.0)) * n_seen / int(np.count_nonzero(band))
+                    hit = (1.0 - seam_support(share, 0.0)) * n_seen / n_band
             self._outlines[key] = hit
         return hit
+
+    def _measure(self, band: np.ndarray, win: tuple[slice, slice]) -> tuple[int, float]:
+        """(pixels of ``band``, bool in window ``win``, where the map can see a boundary; the share of them
+        with evidence above 0.5)."""
+        seen = band & self.measurable[win]
+        n_seen = int(np.count_nonzero(seen))
+        return n_seen, (float(np.count_nonzero(self.map[win][seen] > 0.5)) / n_seen if n_seen else 0.0)
 
     @property
     def measurable(self) -> np.ndarray:
@@ -293,10 +306,8 @@ class BoundaryEvidence:
         if not band.any():
             return out  # neighbours within the graph's edge distance that do not touch
         g = self.map[win]
-        seen = band & self.measurable[win]
-        n_seen = int(np.count_nonzero(seen))
-        self._measured[k] = (n_seen / int(band.sum()),
-                             float(np.count_nonzero(g[seen] > 0.5)) / n_seen if n_seen else 0.0)
+        n_seen, share = self._measure(band, win)
+        self._measured[k] = (n_seen / int(band.sum()), share)
         out[0] = float(g[band].mean())
         out[1] = float(np.count_nonzero(g[band] > 0.5)) / band.sum()
         z, valid = self.z[win], self.valid[win]

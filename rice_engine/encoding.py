@@ -318,7 +318,8 @@ class FrameEncoder:
     @functools.cached_property
     def evidence(self):
         """The frame's geometric boundary evidence (``boundary_evidence.BoundaryEvidence``), made on
-        first use: only weights with ``cfg.sgs_geo`` or ``cfg.split_geo`` ask for it."""
+        first use: weights with ``cfg.sgs_geo`` or ``cfg.split_geo`` ask for it, and the search's seam and
+        outline terms (``RefineParams.seam_weight``, ``outline_weight``)."""
         from .boundary_evidence import BoundaryEvidence
 
         return BoundaryEvidence(self.xyz, self.valid)

@@ -390,8 +390,8 @@ class Refiner:
         ``labels``: integer H×W, 0 = background, any other id = one object (all 0 is valid: the
         background-only graph is scored). Returns SGS-Net's estimate of the quality of ``labels``
         against the unknown ground truth (its training target, ``meta.score_target``: 0.5·Fn + 0.5·Fn@.75
-        for the shipped weights, the paper's 0.8·F + 0.2·F@.75 otherwise), less the checkpoint's seam term
-        (``RefineParams.seam_weight``: the score the search compares); DeleteNet's keep probability per mask (under
+        for the shipped weights, the paper's 0.8·F + 0.2·F@.75 otherwise), less the checkpoint's seam and outline
+        terms (``RefineParams.seam_weight``, ``outline_weight``: the score the search compares); DeleteNet's keep probability per mask (under
         its input id) and the Add op's candidates: foreground regions no mask covers, from
         ``foreground`` (bool H×W) or, without it, the table-plane estimate. Masks under
         ``min_size`` px (default ``RefineParams().min_size``) are left out of the scored graph and

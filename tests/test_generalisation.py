@@ -169,14 +169,17 @@ def test_run_on_real_weights_is_resumable_and_reported(tmp_path):
     # a record made under another engine rule (here: before the Add op's depth rule, model = the bare version)
     stale = tmp_path / "stale.jsonl"
     stale.write_text("".join(json.dumps({**json.loads(x), "model": refiner.version}) + "\n" for x in lines))
-    assert json.loads(lines[0])["model"] == G.model_key(refiner) != refiner.version
+    assert json.loads(lines[0])["model"] == G.model_key(refiner, base) != refiner.version
+    assert G.model_key(refiner, base) == f"{refiner.version}|add_min_seen=0.1|iterations=1|branch=2"  # base's own
     with pytest.raises(AssertionError, match="refined although cached"):
         G.run_generalisation(NoRefine(), frames, "boxes", base, presets=("shipped", "paper"), methods=methods,
                              cache=stale)
-    # the same checkpoint run with the depth rule off (rice eval --add-min-seen 0) reuses nothing either
-    with pytest.raises(AssertionError, match="refined although cached"):
-        G.run_generalisation(NoRefine(), frames, "boxes", replace(base, add_min_seen=0.0), presets=("shipped", "paper"),
-                             methods=methods, cache=cache)
+    # the same checkpoint run with the depth rule off (rice eval --add-min-seen 0), or with another base rule
+    # (rice eval --outline-weight 4), reuses nothing either
+    for other_rule in ({"add_min_seen": 0.0}, {"outline_weight": 4.0}):
+        with pytest.raises(AssertionError, match="refined although cached"):
+            G.run_generalisation(NoRefine(), frames, "boxes", replace(base, **other_rule), presets=("shipped", "paper"),
+                                 methods=methods, cache=cache)
 
 
 def test_update_checkpoint_meta_changes_the_rule_and_nothing_else(tmp_path):

@@ -21,15 +21,9 @@ from rice_engine.graph import SegGraph
 from rice_engine.types import Frame, InputError, Intrinsics, RefineParams
 
 from test_boundary_evidence import F, H, W, cloud, flat, rect, valid_of
+from test_seam_weight import depth as printed_pair, labels_of, score_with, LEFT, RIGHT
 
 BOX, PATCH = rect(30, 20, 80, 70), rect(40, 100, 90, 145)
-
-
-def labels_of(*masks: np.ndarray) -> np.ndarray:
-    out = np.zeros((H, W), np.int32)
-    for i, m in enumerate(masks, 1):
-        out[m] = i
-    return out
 
 
 def scene() -> np.ndarray:
@@ -66,32 +60,37 @@ def test_an_outline_without_depth_is_not_counted():
 
 
 def test_boundaries_with_other_masks_are_seams_not_outlines():
-    """A patch of table cut in two: each half's outline is the part against the background only, so the
-    pair counts the same outline as the whole (the cut between them is the seam term's to weigh)."""
+    """A patch of table cut in two: each half counts only the part of its outline band that lies against
+    the background, as a share of its whole band (the cut between them is the seam term's to weigh), so
+    each counts less than the whole patch does; beside a box, a patch counts only its sides on the table."""
     ev = evidence(scene())
     whole = SegGraph.from_labels(labels_of(PATCH), 250, 10)
     left, right = PATCH.copy(), PATCH.copy()
     left[:, 122:], right[:, :122] = False, False
     halves = SegGraph.from_labels(labels_of(left, right), 250, 10)
     assert halves.touching
-    per_mask = ev.unsupported_outlines(halves)
-    assert 0.85 < per_mask <= 1.0  # each half: measured all along its outline, no evidence
-    # a box beside the patch: the patch's side facing the box is no outline, the box's outline is a step
-    beside = SegGraph.from_labels(labels_of(BOX, rect(30, 70, 80, 110)), 250, 10)
-    assert 0.3 < ev.unsupported_outlines(beside) < 0.5
+    assert ev.unsupported_outlines(whole) > 0.9
+    assert 0.5 < ev.unsupported_outlines(halves) < 0.85  # about three of each half's four sides
+    beside = SegGraph.from_labels(labels_of(BOX, rect(30, 70, 80, 110)), 250, 10)  # touches the box's right side
+    assert beside.touching
+    # the box counts nothing (a step all round); the patch its three sides on the table, not the one it shares
+    assert 0.35 < 2 * ev.unsupported_outlines(beside) < 0.85
+
+
+def test_a_sliver_of_background_between_neighbours_counts_little():
+    """A mask enclosed by others but for a gap of table 4 px wide on one short side: its outline band against
+    the background is a small part of its whole band, and it counts about that much."""
+    ev = evidence(scene())
+    inner = rect(50, 100, 80, 140)
+    ring = rect(40, 90, 90, 150) & ~inner
+    ring[50:80, 140:144] = False  # the gap: table between the mask and its neighbour on the right
+    g = SegGraph.from_labels(labels_of(inner, ring), 250, 10)
+    u_inner = ev._outline(g.masks[0], g.labels)
+    assert 0.0 < u_inner < 0.35
 
 
 def _scores(nets, z: np.ndarray, graphs, w: float) -> list[float]:
-    from rice_engine.encoding import FrameEncoder
-    from rice_engine.tree import score_graphs
-
-    class Ctx:
-        pass
-
-    ctx = Ctx()
-    ctx.enc = FrameEncoder(nets, np.full((H, W, 3), 128, np.uint8), cloud(z), device=torch.device("cpu"))
-    ctx.params = RefineParams(outline_weight=w, seam_weight=0.0)
-    return score_graphs(ctx, graphs, [None] * len(graphs), expandable=False)
+    return score_with(nets, z, graphs, outline_weight=w, seam_weight=0.0)
 
 
 def test_the_term_takes_the_score_down_in_logit_units(random_nets):
@@ -103,7 +102,21 @@ def test_the_term_takes_the_score_down_in_logit_units(random_nets):
     logit = np.log(s0[0] / (1 - s0[0]))
     assert s4[0] == pytest.approx(1 / (1 + np.exp(-(logit - 4.0 * u))), rel=1e-4)
     assert s4[0] < s0[0]
-    assert s4[1] == s0[1]  # the box alone: nothing taken
+    assert s4[1] == pytest.approx(s0[1], rel=1e-6)  # the box alone: nothing taken
+
+
+def test_the_seam_and_outline_terms_add_up(random_nets):
+    """A box printed in two colours (an unsupported seam) beside a patch of table (an unsupported outline):
+    with both weights the logit loses w_seam · u_seam + w_outline · u_outline."""
+    z = printed_pair(False)
+    g = SegGraph.from_labels(labels_of(LEFT, RIGHT, rect(100, 30, 118, 130)), 250, 10)
+    ev = evidence(z)
+    u_seam, u_out = ev.unsupported_seams(g), ev.unsupported_outlines(g)
+    assert u_seam > 0.1 and u_out > 0.1
+    s0 = score_with(random_nets, z, [g], seam_weight=0.0, outline_weight=0.0)[0]
+    both = score_with(random_nets, z, [g], seam_weight=2.0, outline_weight=3.0)[0]
+    logit = np.log(s0 / (1 - s0))
+    assert both == pytest.approx(1 / (1 + np.exp(-(logit - 2.0 * u_seam - 3.0 * u_out))), rel=1e-4)
 
 
 def test_the_weight_comes_from_the_checkpoint_unless_the_request_sets_it(random_nets):

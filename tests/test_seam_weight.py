@@ -103,7 +103,8 @@ def test_a_seam_at_the_image_edge_is_measured_only_inside_the_image():
     assert ev.measured_share(a, b) < 1.0  # the rows within MEASURE_PX of the edge are not measured
 
 
-def _scores(nets, z: np.ndarray, graphs, w: float) -> list[float]:
+def score_with(nets, z: np.ndarray, graphs, **params) -> list[float]:
+    """``score_graphs`` of ``graphs`` on a grey image over depth ``z``, under ``RefineParams(**params)``."""
     from rice_engine.encoding import FrameEncoder
     from rice_engine.tree import score_graphs
 
@@ -112,8 +113,12 @@ def _scores(nets, z: np.ndarray, graphs, w: float) -> list[float]:
 
     ctx = Ctx()
     ctx.enc = FrameEncoder(nets, np.full((H, W, 3), 128, np.uint8), cloud(z), device=torch.device("cpu"))
-    ctx.params = RefineParams(seam_weight=w)
+    ctx.params = RefineParams(**params)
     return score_graphs(ctx, graphs, [None] * len(graphs), expandable=False)
+
+
+def _scores(nets, z: np.ndarray, graphs, w: float) -> list[float]:
+    return score_with(nets, z, graphs, seam_weight=w)
 
 
 def test_the_term_takes_the_score_down_in_logit_units(random_nets):

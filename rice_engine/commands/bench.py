@@ -182,7 +182,7 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
     ref = refiner.resolve_params(RefineParams(threshold=threshold, margin=0.0, add_margin=0.0, merge_margin=0.0,
                                                 delete_margin=0.0, min_cut_step=0.0, seam_weight=0.0,
                                                 outline_weight=0.0))
-    out: dict[str, Any] = {"threshold": ref.threshold, "rules": "paper (every margin 0, no surface check, SGS-Net alone)", "machine": {"platform": platform.platform(), "processor": platform.processor(),
+    out: dict[str, Any] = {"threshold": ref.threshold, "rules": "paper (every margin 0, no surface check, SGS-Net alone; the engine's own rules, such as Add candidates needing depth, apply)", "machine": {"platform": platform.platform(), "processor": platform.processor(),
                                        "torch": torch.__version__, "threads": torch.get_num_threads(),
                                        "device": refiner.device, "torch_cuda": torch.version.cuda,
                                        "gpu": (torch.cuda.get_device_name(torch.device(refiner.device))
@@ -191,8 +191,9 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
                            "model_version": refiner.version, "objects": objects, "size": [w, h],
                            "initial_objects": int(len(np.unique(initial)) - 1)}
     modes = {"cached": ref, "uncached": replace(ref, cache=False)}
-    if refiner.default_seam_weight > 0:  # the same search with the checkpoint's seam term: what it costs
-        modes["seams"] = replace(ref, seam_weight=refiner.default_seam_weight)
+    if refiner.default_seam_weight > 0 or refiner.default_outline_weight > 0:  # the checkpoint's boundary terms: their cost
+        modes["seams"] = replace(ref, seam_weight=refiner.default_seam_weight,
+                                 outline_weight=refiner.default_outline_weight)
     modes = time_modes(refiner, frame, initial, modes, repeats)
     cached, uncached = modes["cached"], modes["uncached"]
     seams = modes.get("seams")
@@ -204,7 +205,8 @@ def run_bench(weights: Optional[str] = None, objects: int = 20, repeats: int = 5
                         "speedup_rounds": {"min": min(rounds), "median": _pct(rounds, 50), "max": max(rounds)}}
     if seams is not None:
         seams.pop("labels")
-        out["reference"]["seams"] = {**seams, "seam_weight": refiner.default_seam_weight}
+        out["reference"]["seams"] = {**seams, "seam_weight": refiner.default_seam_weight,
+                                     "outline_weight": refiner.default_outline_weight}
     out["flops"] = count_flops(refiner, frame, cached["crops_encoded"])
     out["flops"]["measured_s"] = cached["p50"]
     out["flops"]["times_floor"] = cached["p50"] / out["flops"]["floor_s"]
@@ -255,7 +257,8 @@ def format_report(r: dict[str, Any]) -> str:
     lines.append(f"cached is {ref['speedup']:.1f}× faster (p50 over p50; per round {sr['min']:.1f}–{sr['max']:.1f}×, "
                  f"median {sr['median']:.1f}×); identical labels: {ref['identical_labels']}")
     if "seams" in ref:
-        lines.append(f"seams: cached, with the checkpoint's seam term (weight {ref['seams']['seam_weight']:g}): "
+        lines.append(f"seams: cached, with the checkpoint's seam term (weight {ref['seams']['seam_weight']:g}) and "
+                     f"outline term (weight {ref['seams'].get('outline_weight', 0):g}): "
                      f"{ref['seams']['p50'] / ref['cached']['p50']:.2f}× the cached p50")
     f = r["flops"]
     lines.append(f"FLOPs: backbone {f['backbone_flops'] / 1e9:.2f} G + {f['crops']} crops × {f['crop_flops'] / 1e6:.0f} M "

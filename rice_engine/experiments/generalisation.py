@@ -18,7 +18,7 @@ fitted on real frames is which of them a fold takes.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Iterable, Optional, Sequence
 
@@ -49,7 +49,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "margins-x2": {"margin": 0.1, "merge_margin": 0.4, "delete_margin": 0.1},
     # SGS-Net's score taken down by the segmentation's unsupported seams (boundary_evidence.unsupported_seams):
     # 2, 4 and 8 logit units per unit of unsupported seam per mask (rice_v1 ships 4 since session 16;
-    # no-seams: SGS-Net alone, the rules before)
+    # no-seams: without the seam term, the rules before)
     "no-seams": {"seam_weight": 0.0},
     "shipped+seams2": {"seam_weight": 2.0},
     "shipped+seams4": {"seam_weight": 4.0},
@@ -148,10 +148,15 @@ ENGINE_RULES = ("add_min_seen",)
 
 
 def model_key(refiner, base: Optional[RefineParams] = None) -> str:
-    """What a record's ``model`` holds: the checkpoint (``Refiner.version``) and the values of
-    ``ENGINE_RULES`` in ``base`` (default: the engine's defaults)."""
+    """What a record's ``model`` holds: the checkpoint (``Refiner.version``), the values of ``ENGINE_RULES``
+    in ``base`` (default: the engine's defaults), and every other field of ``base`` that is not the default
+    (``rice eval --seam-weight 8``, ``--outline-weight 4``, …), so that a run under other base rules reuses
+    nothing. The seed is the experiment's own."""
     base = RefineParams() if base is None else base
-    return "|".join([refiner.version, *(f"{k}={getattr(base, k)}" for k in ENGINE_RULES)])
+    default = RefineParams()
+    other = [f"{f.name}={getattr(base, f.name)}" for f in fields(RefineParams)
+             if f.name not in ENGINE_RULES and f.name != "seed" and getattr(base, f.name) != getattr(default, f.name)]
+    return "|".join([refiner.version, *(f"{k}={getattr(base, k)}" for k in ENGINE_RULES), *other])
 
 
 def _current(r: Record, model: str) -> bool:

@@ -76,7 +76,7 @@ class ScoreResponseJSON(BaseModel):
     height: int
     score: float = Field(description="SGS-Net's estimate of the labels' quality against the unknown truth, in [0, 1] "
                                "(its training target: 0.5·Fn + 0.5·Fn@.75 for the shipped weights, "
-                               "0.8·F + 0.2·F@.75 for the paper's), less the checkpoint's seam term "
+                               "0.8·F + 0.2·F@.75 for the paper's), less the checkpoint's seam and outline terms "
                                "(the score the search compares)")
     num_objects: int
     objects: list[ScoredObjectOut] = Field(description="every id of the labels, in increasing order")

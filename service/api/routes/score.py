@@ -22,7 +22,7 @@ router = APIRouter(tags=["score"])
 async def score(request: Request, settings: SettingsDep, core: CoreDep):
     """SGS-Net's estimate, in [0, 1], of the quality of `labels` against the (unknown) ground truth (its
     training target: 0.5·Fn + 0.5·Fn@.75 for the shipped weights, the paper's 0.8·F + 0.2·F@.75 otherwise)
-    (less the checkpoint's seam term: the score the search compares),
+    (less the checkpoint's seam and outline terms: the score the search compares),
     DeleteNet's keep probability per mask, and the foreground regions no mask covers: a robot can look
     again before it grasps. Multipart: parts `rgb`, `depth` (or `xyz`), `labels`, optional `foreground`,
     and a JSON `params` part (intrinsics, depth_scale, min_size, deadline_ms, request_id). Protobuf: a
