@@ -252,8 +252,8 @@ class BoundaryEvidence:
         return hit
 
     def _measure(self, band: np.ndarray, win: tuple[slice, slice]) -> tuple[int, float]:
-        """(pixels of ``band``, bool in window ``win``, where the map can see a boundary; the share of them
-        with evidence above 0.5)."""
+        """For ``band`` (bool, the size of window ``win``): how many of its pixels the map can see a boundary
+        at (``measurable``), and the share of those with evidence above 0.5 (0 when there are none)."""
         seen = band & self.measurable[win]
         n_seen = int(np.count_nonzero(seen))
         return n_seen, (float(np.count_nonzero(self.map[win][seen] > 0.5)) / n_seen if n_seen else 0.0)
