@@ -122,10 +122,9 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     w, wo = ctx.params.seam_weight or 0.0, ctx.params.outline_weight or 0.0
     if w > 0 or wo > 0:
         t = time.perf_counter()
-        ev = enc.evidence
-        u = torch.tensor([(w * ev.unsupported_seams(g) if w > 0 else 0.0)
-                          + (wo * ev.unsupported_outlines(g) if wo > 0 else 0.0) for g in graphs], dtype=logit.dtype)
-        logit = logit - u
+        terms = [(wt, f) for wt, f in ((w, enc.evidence.unsupported_seams), (wo, enc.evidence.unsupported_outlines))
+                 if wt > 0]
+        logit = logit - torch.tensor([sum(wt * f(g) for wt, f in terms) for g in graphs], dtype=logit.dtype)
         enc.add_time("evidence", time.perf_counter() - t)
     return [float(x) for x in torch.sigmoid(logit).numpy()]
 
