@@ -24,15 +24,15 @@ def _synth(args: argparse.Namespace) -> int:
 
         extra = dict(style=args.style, assets=args.assets, sensors=tuple(args.sensor) if args.sensor else None,
                      camouflage=args.camouflage, twins=args.twins, two_tone=args.two_tone,
-                     commercial_only=args.commercial_only)
+                     open_containers=args.open_containers, commercial_only=args.commercial_only)
         cache = Path(args.assets).expanduser() if args.assets else default_cache()
         if args.assets != "none" and not (cache / MANIFEST).is_file():
             print(f"note: no asset cache at {cache} (run `rice data assets`); using generated packaging, "
                   f"procedural surfaces and default-style objects only", file=sys.stderr)
-    elif args.assets or args.sensor or args.camouflage or args.twins or args.two_tone or args.commercial_only:
-        print("--assets, --sensor, --camouflage, --twins, --two-tone and --commercial-only apply to --style "
-              "realistic and shelf only",
-              file=sys.stderr)
+    elif (args.assets or args.sensor or args.camouflage or args.twins or args.two_tone or args.open_containers
+          or args.commercial_only):
+        print("--assets, --sensor, --camouflage, --twins, --two-tone, --open-containers and --commercial-only "
+              "apply to --style realistic and shelf only", file=sys.stderr)
         return 2
     try:
         cfg = SynthConfig(split=args.split, seed=args.seed, width=args.width, height=args.height, views=args.views,
@@ -119,6 +119,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--two-tone", type=float, default=0.0, metavar="SHARE",
                    help="realistic / shelf: share of objects with strong colour edges of their own (two-tone "
                         "default-style objects, stickers on scanned products and packages; default 0)")
+    s.add_argument("--open-containers", type=float, default=0.0, metavar="SHARE",
+                   help="realistic / shelf: share of objects that are open containers (procedural cups and bowls, "
+                        "whose inside lies behind a depth step at the front rim: one object; default 0)")
     s.add_argument("--commercial-only", action="store_true",
                    help="realistic / shelf: only cached assets whose licence lets weights trained on them be used "
                         "commercially (no HOPE scans, no TurboSquid models; GSO, robosuite, fonts, clip art, "

@@ -1,4 +1,5 @@
-"""Procedural product packaging: boxes, cans, jars, bottles and pouches covered in printed labels.
+"""Procedural product packaging: boxes, cans, jars, bottles and pouches covered in printed labels,
+and open containers (cups, bowls, tubs) whose inside shows over the rim.
 
 Real tabletop objects are mostly products whose printed labels have edges as strong as the
 object's own boundary (text, logos, photos, colour blocks, barcodes). Flat colours teach a
@@ -6,7 +7,10 @@ segmenter that every strong colour edge is an object boundary; these meshes teac
 
 Each package is one mesh with one texture atlas (PyBullet's TinyRenderer draws one texture per
 visual shape): a box's six panels, a can's wrap-around label and its two lids, a bottle's
-lathe strip (body label, bare plastic, cap), a pouch's front and back. Everything is drawn with
+lathe strip (body label, bare plastic, cap), a pouch's front and back, an open container's lathe strip
+(outside, rim, inside wall, inner floor). An open container is one object whose inside, seen over the
+front rim, lies behind a depth step, as two touching objects do: the scenes that teach a judge that a
+step alone does not make two objects (a mug cut at its rim by the classical segmenter). Everything is drawn with
 PIL from a ``numpy.random.Generator``, so a package is a pure function of its seed and of the
 ``LabelResources`` (fonts, clip art, photos) it draws from.
 
@@ -28,7 +32,8 @@ import cv2
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-KINDS = ("box", "can", "jar", "bottle", "pouch")
+KINDS = ("box", "can", "jar", "bottle", "pouch", "cup", "bowl")
+OPEN_KINDS = ("cup", "bowl")  # open containers: not in DEFAULT_KIND_WEIGHTS, drawn by the generators' own share
 DEFAULT_KIND_WEIGHTS = {"box": 0.38, "can": 0.22, "jar": 0.08, "bottle": 0.17, "pouch": 0.15}
 SYSTEM_FONT_GLOBS = ("/usr/share/fonts/**/*.ttf", "/usr/share/fonts/**/*.otf")
 # scikit-image's sample images: the terms each one's docstring states; the package itself is BSD-3-Clause
@@ -777,6 +782,48 @@ def _build_pouch(rng: np.random.Generator, res: LabelResources, tex_px: int) -> 
     return PackageMesh("pouch", _centre(verts), faces, uvs, atlas, shiny=bool(rng.random() < 0.25), name="pouch")
 
 
+def _build_open(rng: np.random.Generator, res: LabelResources, tex_px: int, bowl: bool) -> PackageMesh:
+    """An open container: a cup or tub (straight or slightly flared wall) or a bowl (wide, shallow, flared),
+    with a wall of thickness and a rounded-off rim. The outside is the glaze colour or a printed wrap; the
+    inside is the glaze or white, as real mugs, bowls and food tubs are, darkening towards the floor."""
+    if bowl:
+        rt = rng.uniform(0.06, 0.11)
+        rb, h = rt * rng.uniform(0.45, 0.7), rt * rng.uniform(0.45, 0.8)
+    else:
+        rb = rng.uniform(0.03, 0.05)
+        rt, h = rb * rng.uniform(1.0, 1.25), rng.uniform(0.07, 0.13)
+    t = rng.uniform(0.003, 0.007)  # wall
+    floor = t * rng.uniform(1.0, 2.0)
+    lip = t / 2
+    # profile bottom → outside → rim → inside → inner floor: each face of the lathe then faces outwards
+    prof = np.array([(0.0, 0.0), (rb * 0.95, 0.0), (rb, 0.003), (rt, h - lip), (rt - lip, h), (rt - t + lip * 0.2, h - lip),
+                     (rb - t, floor + lip), (rb - t - lip, floor), (0.0, floor)], float)
+    seg = np.r_[0, np.cumsum(np.linalg.norm(np.diff(prof, axis=0), axis=1))]
+    total = seg[-1]
+    ppm = tex_px / max(2 * np.pi * rt, total)
+    TW, TH = max(16, int(2 * np.pi * rt * ppm)), max(16, int(total * ppm))
+    pal = palette(rng)
+    glaze = pal[int(rng.integers(len(pal)))] if rng.random() < 0.75 else np.array([0.93, 0.93, 0.9])
+    inside = glaze if rng.random() < 0.6 else np.array([0.95, 0.95, 0.93])
+    atlas = np.empty((TH, TW, 3), np.uint8)
+    row = lambda s: int(round((1 - s / total) * (TH - 1)))  # noqa: E731  rows from the top = the end of the profile
+    atlas[:] = _rgb(inside)
+    # the inside in its own shade (baked ambient occlusion: the renderer lights an inside wall as brightly as an
+    # outside one, a real cup's inside is darker towards its floor, a deep cup's more than a bowl's)
+    dark = rng.uniform(0.55, 0.85) if bowl else rng.uniform(0.3, 0.7)
+    for r in range(row(seg[4]) + 1):
+        s_r = (1 - r / max(TH - 1, 1)) * total  # arc length at this row
+        depth = min(max((s_r - seg[4]) / max(seg[7] - seg[4], 1e-9), 0.0), 1.0) ** 0.7
+        atlas[r] = (atlas[r].astype(np.float32) * (1.0 - (1.0 - dark) * depth)).astype(np.uint8)
+    atlas[row(seg[4]):] = _rgb(glaze)  # the outside and the rim's outer half
+    r0, r1 = row(seg[3] - rng.uniform(0.05, 0.25) * (seg[3] - seg[2])), row(seg[2] + rng.uniform(0.0, 0.2) * (seg[3] - seg[2]))
+    if rng.random() < 0.5 and r1 - r0 > 8:  # a printed wrap (a food tub, a souvenir mug)
+        atlas[r0:r1] = label_texture(rng, TW, r1 - r0, res, "wrap", pal)
+    vert, faces, uv = _lathe(prof, seg / total, 40)
+    kind = "bowl" if bowl else "cup"
+    return PackageMesh(kind, _centre(vert), faces, uv, atlas, shiny=bool(rng.random() < 0.2), name=kind)
+
+
 def make_package(rng: np.random.Generator, kind: Optional[str] = None, res: Optional[LabelResources] = None,
                  tex_px: int = 768, kind_weights: Optional[dict[str, float]] = None) -> PackageMesh:
     """One package of ``kind`` (drawn from ``kind_weights`` when None), deterministic from ``rng``."""
@@ -794,6 +841,8 @@ def make_package(rng: np.random.Generator, kind: Optional[str] = None, res: Opti
         return _build_bottle(rng, res, tex_px)
     if kind == "pouch":
         return _build_pouch(rng, res, tex_px)
+    if kind in OPEN_KINDS:
+        return _build_open(rng, res, tex_px, bowl=kind == "bowl")
     raise ValueError(f"unknown package kind {kind!r}; choose from {KINDS}")
 
 

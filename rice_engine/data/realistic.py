@@ -304,7 +304,8 @@ class _Builder:
         A share ``cfg.twins`` of the objects are identical copies of the object made just before (the same
         product twice, side by side: only geometry tells them apart). Of the others, a share
         ``cfg.camouflage`` wears the table top's texture (see :meth:`camouflage`) and a share
-        ``cfg.two_tone`` gets strong colour edges of its own (see :meth:`mislead`). A share of 0 draws
+        ``cfg.two_tone`` gets strong colour edges of its own (see :meth:`mislead`); a share ``cfg.open_containers``
+        of the new objects are open containers (a cup or bowl from ``packaging``). A share of 0 draws
         nothing, so splits made before an option existed regenerate unchanged."""
         cfg, rng = self.cfg, self.rng
         if cfg.twins > 0 and self._remake is not None and rng.random() < cfg.twins:
@@ -379,12 +380,19 @@ class _Builder:
     def _make_object(self, pos: list[float], upright: bool) -> tuple[int, SceneObject, float]:
         import pybullet as p
 
-        from .packaging import make_package
+        from .packaging import OPEN_KINDS, make_package
         from .synth import create_body, make_texture, sample_object
 
         rng, pb = self.rng, self.pb
         weights = SOURCE_WEIGHTS if self.scanned else SOURCE_WEIGHTS_NO_ASSETS
-        src = _choose(rng, weights)
+        share = getattr(self.cfg, "open_containers", 0.0)
+        open_kind = None
+        if share > 0 and rng.random() < share:  # an open container (no draw at 0: older splits regenerate as they were)
+            src, open_kind = "packaging", OPEN_KINDS[int(rng.integers(len(OPEN_KINDS)))]
+        else:
+            src = _choose(rng, weights)
+        if open_kind is not None:  # cups and bowls mostly stand on their base, as they do on real tables
+            upright = upright or bool(rng.random() < 0.7)
         orn = self._orientation(upright)
         if src == "scanned":
             e = self.scanned[int(rng.integers(len(self.scanned)))]
@@ -403,7 +411,7 @@ class _Builder:
             self._remake, self._base_texture = scanned, str(e["texture"]) if e.get("texture") else None
             return scanned(pos, orn)
         if src == "packaging":
-            m = make_package(rng, res=self.res, tex_px=int(rng.choice([384, 512, 768])))
+            m = make_package(rng, open_kind, res=self.res, tex_px=int(rng.choice([384, 512, 768])))
             v, idx, uv, n = m.soup()
             hull = np.unique(np.round(m.vertices, 5), axis=0)
             mass = float(np.clip(400.0 * m.volume(), 0.02, 1.5))

@@ -126,6 +126,9 @@ class SynthConfig:
     # colour edges of their own (two-tone default-style objects, stickers on scans and packages); 0 draws nothing
     twins: float = 0.0
     two_tone: float = 0.0
+    # realistic / shelf: the share of objects that are open containers (procedural cups and bowls, packaging's
+    # OPEN_KINDS): one object whose inside lies behind a depth step at its front rim; 0 draws nothing
+    open_containers: float = 0.0
     # realistic / shelf: draw only on cached assets whose licence lets the weights trained on them be used
     # commercially (no HOPE scans, no TurboSquid models: rice_engine.licences.classify)
     commercial_only: bool = False
@@ -143,7 +146,7 @@ class SynthConfig:
             raise ValueError(f"camouflage must be a share in [0, 1], got {self.camouflage}")
         if self.camouflage and self.style != "realistic":
             raise ValueError("camouflage applies to the realistic style only")
-        for name in ("twins", "two_tone"):
+        for name in ("twins", "two_tone", "open_containers"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be a share in [0, 1], got {v}")
@@ -155,10 +158,11 @@ class SynthConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         if self.style == "default":  # the default style's synth_config.json stays as it was
-            for k in ("style", "assets", "sensors", "camouflage", "twins", "two_tone", "commercial_only"):
+            for k in ("style", "assets", "sensors", "camouflage", "twins", "two_tone", "open_containers",
+                      "commercial_only"):
                 d.pop(k)
             return d
-        for k in ("camouflage", "twins", "two_tone"):  # realistic splits made before the options keep their config
+        for k in ("camouflage", "twins", "two_tone", "open_containers"):  # realistic splits made before the options keep their config
             if not d[k]:
                 d.pop(k)
         if not self.commercial_only:
