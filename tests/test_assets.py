@@ -230,13 +230,24 @@ def test_open_containers_are_closed_hollow_solids(kind, seed):
     fwd = {tuple(e) for e in edges.tolist()}
     assert len(fwd) == len(edges)  # no edge is walked twice the same way
     assert all((b, a) in fwd for a, b in fwd)  # closed: every edge has its partner
-    assert m.volume() > 1e-6
+    t = m.vertices[m.faces]
+    assert np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6 > 1e-6  # signed: faces point out
     v = m.vertices
     height = v[:, 2].max() - v[:, 2].min()
     on_axis = np.hypot(v[:, 0], v[:, 1]) < 1e-6
     assert on_axis.any() and v[on_axis, 2].max() < v[:, 2].max() - 0.4 * height
     width = v[:, 0].max() - v[:, 0].min()
     assert (width > height) if kind == "bowl" else (height > 0.5 * width)
+    # the inside wall (faces turned to the axis) is shaded darker towards the floor than at the rim
+    c, fn = t.mean(axis=1), np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    inner = np.einsum("ij,ij->i", c[:, :2], fn[:, :2]) < -0.5 * np.linalg.norm(c[:, :2], axis=1) * np.linalg.norm(fn, axis=1)
+    uv = m.uvs[inner].mean(axis=1)
+    th, tw = m.texture.shape[:2]
+    px = m.texture[np.clip(((1 - uv[:, 1]) * (th - 1)).round().astype(int), 0, th - 1),
+                   np.clip((uv[:, 0] * (tw - 1)).round().astype(int), 0, tw - 1)].astype(float).mean(axis=1)
+    z = c[inner, 2]
+    low, high = px[z < np.quantile(z, 0.2)].mean(), px[z > np.quantile(z, 0.8)].mean()
+    assert low < 0.95 * high
 
 
 def test_label_textures_have_strong_internal_edges():

@@ -9,7 +9,7 @@ Each package is one mesh with one texture atlas (PyBullet's TinyRenderer draws o
 visual shape): a box's six panels, a can's wrap-around label and its two lids, a bottle's
 lathe strip (body label, bare plastic, cap), a pouch's front and back, an open container's lathe strip
 (outside, rim, inside wall, inner floor). An open container is one object whose inside, seen over the
-front rim, lies behind a depth step, as two touching objects do: the scenes that teach a judge that a
+front rim, lies behind a depth step, as two touching objects do: scenes meant to teach a judge that a
 step alone does not make two objects (a mug cut at its rim by the classical segmenter). Everything is drawn with
 PIL from a ``numpy.random.Generator``, so a package is a pure function of its seed and of the
 ``LabelResources`` (fonts, clip art, photos) it draws from.
@@ -710,6 +710,17 @@ def _build_can(rng: np.random.Generator, res: LabelResources, tex_px: int, jar: 
                        name="jar" if jar else "can")
 
 
+def _strip(prof: np.ndarray, radius: float, tex_px: int):
+    """A lathe profile's texture strip: (arc length at each profile point, the total, atlas width, height, row),
+    the atlas ``2π · radius`` wide and as long as the profile at ``tex_px`` over the larger; ``row(s)`` is the atlas
+    row of arc length ``s`` (rows from the top of the image = the end of the profile, v = 1)."""
+    seg = np.r_[0, np.cumsum(np.linalg.norm(np.diff(prof, axis=0), axis=1))]
+    total = float(seg[-1])
+    ppm = tex_px / max(2 * np.pi * radius, total)
+    tw, th = max(16, int(2 * np.pi * radius * ppm)), max(16, int(total * ppm))
+    return seg, total, tw, th, lambda s: int(round((1 - s / total) * (th - 1)))
+
+
 def _build_bottle(rng: np.random.Generator, res: LabelResources, tex_px: int) -> PackageMesh:
     rb = rng.uniform(0.025, 0.045)
     hb = rng.uniform(0.08, 0.18)
@@ -724,17 +735,12 @@ def _build_bottle(rng: np.random.Generator, res: LabelResources, tex_px: int) ->
     prof = ([(0.0, 0.0), (rb * 0.92, 0.0), (rb, 0.006), (rb, hb)] + shoulder
             + [(rn, hb + hs + hn), (rc, hb + hs + hn), (rc, top), (rc * 0.9, top + 0.002), (0.0, top + 0.002)])
     prof = np.asarray(prof, float)
-    seg = np.r_[0, np.cumsum(np.linalg.norm(np.diff(prof, axis=0), axis=1))]
-    total = seg[-1]
-    ppm = tex_px / max(2 * np.pi * rb, total)
-    TW, TH = max(16, int(2 * np.pi * rb * ppm)), max(16, int(total * ppm))
+    seg, total, TW, TH, row = _strip(prof, rb, tex_px)
     pal = palette(rng)
     plastic = pal[int(rng.integers(len(pal)))] if rng.random() < 0.7 else np.array([0.9, 0.92, 0.95])
     cap = pal[int(rng.integers(len(pal)))]
     atlas = np.empty((TH, TW, 3), np.uint8)
     atlas[:] = _rgb(plastic)
-    # rows from the top of the image = the top of the bottle (v = 1)
-    row = lambda s: int(round((1 - s / total) * (TH - 1)))  # noqa: E731
     cap_s = seg[len(prof) - 4]
     atlas[:row(cap_s) + 1] = _rgb(cap)
     lab_lo, lab_hi = seg[2] + rng.uniform(0.1, 0.3) * (hb - 0.006), seg[3] - rng.uniform(0.0, 0.15) * (hb - 0.006)
@@ -784,7 +790,7 @@ def _build_pouch(rng: np.random.Generator, res: LabelResources, tex_px: int) -> 
 
 def _build_open(rng: np.random.Generator, res: LabelResources, tex_px: int, bowl: bool) -> PackageMesh:
     """An open container: a cup or tub (straight or slightly flared wall) or a bowl (wide, shallow, flared),
-    with a wall of thickness and a rounded-off rim. The outside is the glaze colour or a printed wrap; the
+    with a wall of thickness and a bevelled rim. The outside is the glaze colour or a printed wrap; the
     inside is the glaze or white, as real mugs, bowls and food tubs are, darkening towards the floor."""
     if bowl:
         rt = rng.uniform(0.06, 0.11)
@@ -798,15 +804,11 @@ def _build_open(rng: np.random.Generator, res: LabelResources, tex_px: int, bowl
     # profile bottom → outside → rim → inside → inner floor: each face of the lathe then faces outwards
     prof = np.array([(0.0, 0.0), (rb * 0.95, 0.0), (rb, 0.003), (rt, h - lip), (rt - lip, h), (rt - t + lip * 0.2, h - lip),
                      (rb - t, floor + lip), (rb - t - lip, floor), (0.0, floor)], float)
-    seg = np.r_[0, np.cumsum(np.linalg.norm(np.diff(prof, axis=0), axis=1))]
-    total = seg[-1]
-    ppm = tex_px / max(2 * np.pi * rt, total)
-    TW, TH = max(16, int(2 * np.pi * rt * ppm)), max(16, int(total * ppm))
+    seg, total, TW, TH, row = _strip(prof, rt, tex_px)
     pal = palette(rng)
     glaze = pal[int(rng.integers(len(pal)))] if rng.random() < 0.75 else np.array([0.93, 0.93, 0.9])
     inside = glaze if rng.random() < 0.6 else np.array([0.95, 0.95, 0.93])
     atlas = np.empty((TH, TW, 3), np.uint8)
-    row = lambda s: int(round((1 - s / total) * (TH - 1)))  # noqa: E731  rows from the top = the end of the profile
     atlas[:] = _rgb(inside)
     # the inside in its own shade (baked ambient occlusion: the renderer lights an inside wall as brightly as an
     # outside one, a real cup's inside is darker towards its floor, a deep cup's more than a bowl's)

@@ -391,7 +391,7 @@ class _Builder:
             src, open_kind = "packaging", OPEN_KINDS[int(rng.integers(len(OPEN_KINDS)))]
         else:
             src = _choose(rng, weights)
-        if open_kind is not None:  # cups and bowls mostly stand on their base, as they do on real tables
+        if open_kind is not None:  # cups and bowls mostly stand on their base (70 % of those the scene would not stand)
             upright = upright or bool(rng.random() < 0.7)
         orn = self._orientation(upright)
         if src == "scanned":
