@@ -385,14 +385,12 @@ class _Builder:
 
         rng, pb = self.rng, self.pb
         weights = SOURCE_WEIGHTS if self.scanned else SOURCE_WEIGHTS_NO_ASSETS
-        share = getattr(self.cfg, "open_containers", 0.0)
-        open_kind = None
+        share, open_kind = self.cfg.open_containers, None
         if share > 0 and rng.random() < share:  # an open container (no draw at 0: older splits regenerate as they were)
             src, open_kind = "packaging", OPEN_KINDS[int(rng.integers(len(OPEN_KINDS)))]
+            upright = upright or bool(rng.random() < 0.7)  # mostly on its base (70 % of those the scene would not stand)
         else:
             src = _choose(rng, weights)
-        if open_kind is not None:  # cups and bowls mostly stand on their base (70 % of those the scene would not stand)
-            upright = upright or bool(rng.random() < 0.7)
         orn = self._orientation(upright)
         if src == "scanned":
             e = self.scanned[int(rng.integers(len(self.scanned)))]
