@@ -22,7 +22,7 @@ from typing import Callable, Iterable, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from .graph import Mask, SegGraph, crop_image, crop_mask
+from .graph import Mask, SegGraph, crop_image, crop_mask, sample_grid
 from .nets.backbone import pick_level
 from .nets.model import RiceNets
 from .nets.roi import roi_crop_multilevel, to_device
@@ -85,44 +85,67 @@ def bg_item(g: SegGraph, key: object, size: int) -> Item:
     return Item(key, box, crop_image(bg, box, size)[..., 0], 3, False)
 
 
-def xyz_crop(xyz: np.ndarray, box: tuple[float, float, float, float], mask: np.ndarray, size: int) -> np.ndarray:
-    """[3, s, s] nearest XYZ crop, centred on the median valid point under ``mask`` (invalid → 0).
+def xyz_crops(xyz: np.ndarray, boxes: Sequence[tuple[float, float, float, float]], masks: np.ndarray,
+              size: int) -> np.ndarray:
+    """[N, 3, s, s] nearest XYZ crops of ``boxes``, each centred on the median valid point under its
+    mask crop (masks [N, s, s]; a crop with no valid point under its mask: the median of all its valid
+    points; with none: no centring); invalid points → 0. Centring makes the XYZ stream see shape, not
+    where the camera happened to stand.
 
-    Centring makes the XYZ stream see shape, not where the camera happened to stand.
-    """
-    crop = crop_image(xyz, box, size)  # [s, s, 3]
+    All crops in one pass, each value equal to the one-crop computation's: the samples of
+    ``graph.crop_image``, the median as ``np.median`` takes it (the middle value, or the mean of the
+    two middle ones in the points' precision)."""
+    n = len(boxes)
+    if n == 0:
+        return np.zeros((0, 3, size, size), np.float32)
+    h, w = xyz.shape[:2]
+    grids = [sample_grid(b, size) for b in boxes]
+    ys = np.stack([g[0] for g in grids])  # [N, s]
+    xs = np.stack([g[1] for g in grids])
+    vy, vx = (ys >= 0) & (ys < h), (xs >= 0) & (xs < w)
+    crop = xyz[np.clip(ys, 0, h - 1)[:, :, None], np.clip(xs, 0, w - 1)[:, None, :]]  # [N, s, s, 3]
+    crop[~(vy[:, :, None] & vx[:, None, :])] = 0.0  # outside the image: zeros, as crop_image gives
     ok = crop[..., 2] > 0
-    sel = ok & (mask > 0.5)
-    if sel.any():
-        centre = np.median(crop[sel], axis=0)
-    elif ok.any():
-        centre = np.median(crop[ok], axis=0)
-    else:
-        centre = np.zeros(3, np.float32)
-    return np.where(ok[..., None], crop - centre, 0.0).astype(np.float32).transpose(2, 0, 1)
+    sel = ok & (masks > 0.5)
+    # each crop's centre from its valid points under the mask, else from all its valid points
+    use = np.where(sel.reshape(n, -1).any(axis=1)[:, None, None], sel, ok).reshape(n, -1)
+    count = use.sum(axis=1)
+    vals = np.where(use[..., None], crop.reshape(n, -1, 3), np.float32(np.inf))
+    vals.sort(axis=1)
+    rows = np.arange(n)
+    lo = vals[rows, np.maximum(count - 1, 0) // 2]  # [N, 3]
+    hi = vals[rows, count // 2 - (count == 0)]
+    centre = np.where((count % 2 == 1)[:, None], lo, (lo + hi) / np.float32(2.0))
+    centre[count == 0] = 0.0
+    out = np.where(ok[..., None], crop - centre[:, None, None, :], np.float32(0.0))
+    return np.ascontiguousarray(out.astype(np.float32).transpose(0, 3, 1, 2))
 
 
 def crop_tensors(features: list[torch.Tensor], xyz: np.ndarray, items: Sequence[Item], hw: tuple[int, int],
-                 size: int, offsets, pad_to: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                 size: int, offsets, pad_to: Optional[int] = None,
+                 layout: torch.memory_format = torch.contiguous_format) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Network inputs for items: RGB-feature crops [N,C,s,s] (one batched ROI sampling per level,
     differentiable w.r.t. ``features``), XYZ crops [N,3,s,s] and mask crops [N,1,s,s];
-    zero-padded to ``pad_to`` rows if given."""
+    zero-padded to ``pad_to`` rows if given, in memory layout ``layout`` (``RiceNets.crop_layout``)."""
     dev = features[0].device
     # built on the host, sent without a host synchronisation (the levels stay on the host: the
     # crop groups boxes by level there); on the CPU these are the same tensors as before
     boxes = to_device(torch.tensor([it.box for it in items], dtype=torch.float32), dev)
     levels = torch.tensor([it.level for it in items], dtype=torch.int64)
     feat = roi_crop_multilevel(features, boxes, levels, hw, size, offsets=offsets)
-    xyz_t = to_device(torch.from_numpy(np.stack([xyz_crop(xyz, it.box, it.mask, size) for it in items])), dev)
-    msk = to_device(torch.from_numpy(np.stack([it.mask for it in items]))[:, None], dev)
+    masks = np.stack([it.mask for it in items])
+    xyz_t = to_device(torch.from_numpy(xyz_crops(xyz, [it.box for it in items], masks, size)), dev)
+    msk = to_device(torch.from_numpy(masks)[:, None], dev)
     pad = (pad_to or 0) - len(items)
     if pad > 0:
         feat = torch.cat([feat, feat.new_zeros((pad,) + feat.shape[1:])])
         xyz_t = torch.cat([xyz_t, xyz_t.new_zeros((pad,) + xyz_t.shape[1:])])
         msk = torch.cat([msk, msk.new_zeros((pad,) + msk.shape[1:])])
     # One memory layout whatever the chunk: CPU GroupNorm reduces in a different order on
-    # channels-last input, which would break the cached/uncached bit-equality.
-    return feat.contiguous(), xyz_t.contiguous(), msk.contiguous()
+    # channels-last input than on NCHW input, so a layout that followed the chunk would break the
+    # cached/uncached bit-equality; every chunk of a network gets that network's layout.
+    return (feat.contiguous(memory_format=layout), xyz_t.contiguous(memory_format=layout),
+            msk.contiguous(memory_format=layout))
 
 
 class FrameEncoder:
@@ -210,7 +233,8 @@ class FrameEncoder:
                     self.net_time += t_chunk - t
                     raise DeadlineReached(f"{len(items) - start} crops left at the deadline")
                 feat, xyz, msk = crop_tensors(self.features, self.xyz, part, self.hw, self.cfg.crop,
-                                              self.offsets, pad_to=self.chunk)
+                                              self.offsets, pad_to=self.chunk,
+                                              layout=getattr(self.nets, "crop_layout", torch.contiguous_format))
                 bnd = self._boundary(part) if (need_split and self.cfg.split_geo) else None
                 res = self.nets.encode(feat, xyz, msk, need_split=need_split, keep_pooled=self.keep_pooled,
                                        boundary=bnd)
@@ -234,7 +258,8 @@ class FrameEncoder:
         """[chunk, 1, s, s]: the boundary map under the chunk's crops (zero rows for the padding)."""
         crops = np.zeros((self.chunk, 1, self.cfg.crop, self.cfg.crop), np.float32)
         crops[:len(part), 0] = self.evidence.crops([it.box for it in part], self.cfg.crop)
-        return to_device(torch.from_numpy(crops), self.features[0].device)
+        layout = getattr(self.nets, "crop_layout", torch.contiguous_format)
+        return to_device(torch.from_numpy(crops), self.features[0].device).contiguous(memory_format=layout)
 
     def _chunk_estimate(self, need_split: bool) -> float:
         """The longest chunk of this kind so far (a decoder chunk: at least the longest encoder-only one)."""

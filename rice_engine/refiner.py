@@ -100,6 +100,8 @@ class Refiner:
     def __init__(self, nets: RiceNets, device: torch.device, version: str, meta: Optional[dict] = None):
         full_fp32_precision()
         self.nets = nets.to(device).eval()
+        # channels-last crops on the CPU (RiceNets.set_crop_layout: measured faster there); a GPU keeps NCHW
+        self.nets.set_crop_layout(device.type == "cpu")
         # True: every stage timer waits for the device's queued kernels before it reads the clock
         # (rice bench on a GPU); False: timers cost no synchronisation (a served request)
         self.sync_timers = False

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from rice_engine import Frame, InputError, RefineParams
-from rice_engine.encoding import FrameEncoder
-from rice_engine.graph import Mask, SegGraph, crop_mask
+from rice_engine.encoding import FrameEncoder, xyz_crops
+from rice_engine.graph import Mask, SegGraph, crop_image, crop_mask
 from rice_engine.nets.config import NetConfig
 from rice_engine.nets.model import RiceNets
 from rice_engine.ops.graph_ops import OpContext
@@ -91,6 +91,37 @@ def test_crop_mask_square_and_padded(scene):
     assert abs(c.mean() - (40 * 30) / (60 * 60)) < 0.03
 
 
+def _xyz_crop_one_at_a_time(xyz, box, mask, size):
+    """The definition: the nearest crop, less the median valid point under the mask (else of all valid
+    points, else nothing), invalid points 0."""
+    crop = crop_image(xyz, box, size)
+    ok = crop[..., 2] > 0
+    sel = ok & (mask > 0.5)
+    pts = crop[sel] if sel.any() else crop[ok]
+    centre = np.median(pts, axis=0) if len(pts) else np.zeros(3, np.float32)
+    return np.where(ok[..., None], crop - centre, 0.0).astype(np.float32).transpose(2, 0, 1)
+
+
+def test_batched_xyz_crops_equal_the_one_box_definition_exactly():
+    rng = np.random.default_rng(0)
+    h, w, s = 60, 80, 16
+    for trial in range(60):
+        xyz = rng.normal(0, 1, (h, w, 3)).astype(np.float32)
+        xyz[..., 2] = np.abs(xyz[..., 2]) + 0.3
+        xyz[rng.random((h, w)) < rng.random()] = 0.0  # holes, up to all of it
+        n = int(rng.integers(1, 9))
+        boxes = []
+        for _ in range(n):  # inside, across the border and outside the image
+            x0, y0, side = rng.uniform(-30, w), rng.uniform(-30, h), rng.uniform(1, 60)
+            boxes.append((x0, y0, x0 + side, y0 + side))
+        # empty masks, sparse ones (an even or odd count of points under them) and full ones
+        masks = (rng.random((n, s, s)) < rng.choice([0.0, 0.01, 0.3, 1.0])).astype(np.float32)
+        got = xyz_crops(xyz, boxes, masks, s)
+        want = np.stack([_xyz_crop_one_at_a_time(xyz, b, m, s) for b, m in zip(boxes, masks)])
+        assert got.dtype == np.float32 and got.shape == (n, 3, s, s)
+        assert np.array_equal(got, want), trial
+
+
 def test_encoder_shapes_and_cache(refiner, scene):
     frame, gt = scene
     g = SegGraph.from_labels(gt)
@@ -117,6 +148,43 @@ def test_cached_and_uncached_encodings_are_identical(refiner, scene):
     sb = b.ensure(list(reversed(b.graph_items(g, True))), {})
     for k, e in sa.items():
         assert torch.equal(e.sgs, sb[k].sgs) and torch.equal(e.delete, sb[k].delete)
+
+
+def test_cpu_crops_run_channels_last_and_encode_as_nchw_does(refiner, scene, monkeypatch):
+    """The refiner runs the crops' CNNs channels-last on the CPU; the crops reach them in that layout,
+    and the encodings equal the NCHW ones up to the rounding of float sums (a wrong permutation of
+    the layout would change them outright)."""
+    frame, gt = scene
+    g = SegGraph.from_labels(gt)
+    nets = refiner.nets
+    assert nets.crop_layout == torch.channels_last
+    assert nets.streams.rgb.block1[0][0].weight.is_contiguous(memory_format=torch.channels_last)
+    assert nets.split.up1[0][0].weight.is_contiguous(memory_format=torch.channels_last)
+    seen = []
+    encode = nets.encode
+
+    def spy(feat, xyz, msk, **kw):
+        seen.append(all(t.is_contiguous(memory_format=torch.channels_last) for t in (feat, xyz, msk)))
+        return encode(feat, xyz, msk, **kw)
+
+    monkeypatch.setattr(nets, "encode", spy)
+    enc = FrameEncoder(nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
+    last = enc.ensure(enc.graph_items(g, True))
+    monkeypatch.undo()
+    assert seen and all(seen)
+    try:
+        nets.set_crop_layout(False)
+        assert nets.crop_layout == torch.contiguous_format
+        assert nets.streams.rgb.block1[0][0].weight.is_contiguous()
+        ref = FrameEncoder(nets, frame.rgb, frame.point_cloud(), device=torch.device("cpu"))
+        nchw = ref.ensure(ref.graph_items(g, True))
+    finally:
+        nets.set_crop_layout(True)
+    for k, e in last.items():
+        torch.testing.assert_close(e.sgs, nchw[k].sgs, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(e.delete, nchw[k].delete, rtol=1e-4, atol=1e-4)
+        if e.split is not None:
+            np.testing.assert_allclose(e.split, nchw[k].split, rtol=1e-4, atol=1e-4)
 
 
 def test_spare_groups_fill_only_the_padding_of_the_last_chunk(refiner, scene):

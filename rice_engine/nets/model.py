@@ -37,6 +37,18 @@ class RiceNets(nn.Module):
         self.delete_head = EmbeddingHead(cfg, dims)
         self.delete = DeleteNet(cfg, self.delete_head.out_dim)
         self.sgs = SGSNet(cfg, dims)
+        # the memory layout of the node crops and of the convolutions that read them (set_crop_layout)
+        self.crop_layout = torch.contiguous_format
+
+    def set_crop_layout(self, channels_last: bool) -> "RiceNets":
+        """Run the crops' CNNs (the three streams and SplitNet) channels-last, or not. On the CPU the
+        oneDNN convolutions of these small, narrow crops are about a quarter faster channels-last
+        (``rice bench``); the weights are the same, and the results differ from the default layout
+        only in the rounding of float sums. ``FrameEncoder`` lays out the crops to match."""
+        self.crop_layout = torch.channels_last if channels_last else torch.contiguous_format
+        self.streams.to(memory_format=self.crop_layout)
+        self.split.to(memory_format=self.crop_layout)
+        return self
 
     def frame_features(self, rgb: torch.Tensor) -> list[torch.Tensor]:
         """rgb [1,3,H,W] 0..255 → 4 adapted maps [1,C,H/s,W/s] (s = 4, 8, 16, 32)."""
