@@ -42,9 +42,10 @@ class RiceNets(nn.Module):
 
     def set_crop_layout(self, channels_last: bool) -> "RiceNets":
         """Run the crops' CNNs (the three streams and SplitNet) channels-last, or not. On the CPU the
-        oneDNN convolutions of these small, narrow crops are about a quarter faster channels-last
-        (``rice bench``); the weights are the same, and the results differ from the default layout
-        only in the rounding of float sums. ``FrameEncoder`` lays out the crops to match."""
+        oneDNN convolutions of these small, narrow crops are about a quarter faster channels-last (an
+        8-crop chunk 18 → 13 ms on the project's AMD EPYC, docs/performance.md); the weights are the same,
+        and the results differ from the default layout only in the rounding of float sums.
+        ``FrameEncoder`` lays out the crops to match."""
         self.crop_layout = torch.channels_last if channels_last else torch.contiguous_format
         self.streams.to(memory_format=self.crop_layout)
         self.split.to(memory_format=self.crop_layout)
