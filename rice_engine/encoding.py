@@ -118,7 +118,7 @@ def xyz_crops(xyz: np.ndarray, boxes: Sequence[tuple[float, float, float, float]
     centre = np.where((count % 2 == 1)[:, None], lo, (lo + hi) / np.float32(2.0))
     centre[count == 0] = 0.0
     out = np.where(ok[..., None], crop - centre[:, None, None, :], np.float32(0.0))
-    return np.ascontiguousarray(out.astype(np.float32).transpose(0, 3, 1, 2))
+    return np.ascontiguousarray(out.astype(np.float32, copy=False).transpose(0, 3, 1, 2))
 
 
 def crop_tensors(features: list[torch.Tensor], xyz: np.ndarray, items: Sequence[Item], hw: tuple[int, int],
@@ -233,8 +233,7 @@ class FrameEncoder:
                     self.net_time += t_chunk - t
                     raise DeadlineReached(f"{len(items) - start} crops left at the deadline")
                 feat, xyz, msk = crop_tensors(self.features, self.xyz, part, self.hw, self.cfg.crop,
-                                              self.offsets, pad_to=self.chunk,
-                                              layout=getattr(self.nets, "crop_layout", torch.contiguous_format))
+                                              self.offsets, pad_to=self.chunk, layout=self.nets.crop_layout)
                 bnd = self._boundary(part) if (need_split and self.cfg.split_geo) else None
                 res = self.nets.encode(feat, xyz, msk, need_split=need_split, keep_pooled=self.keep_pooled,
                                        boundary=bnd)
@@ -258,8 +257,8 @@ class FrameEncoder:
         """[chunk, 1, s, s]: the boundary map under the chunk's crops (zero rows for the padding)."""
         crops = np.zeros((self.chunk, 1, self.cfg.crop, self.cfg.crop), np.float32)
         crops[:len(part), 0] = self.evidence.crops([it.box for it in part], self.cfg.crop)
-        layout = getattr(self.nets, "crop_layout", torch.contiguous_format)
-        return to_device(torch.from_numpy(crops), self.features[0].device).contiguous(memory_format=layout)
+        return to_device(torch.from_numpy(crops), self.features[0].device).contiguous(
+            memory_format=self.nets.crop_layout)
 
     def _chunk_estimate(self, need_split: bool) -> float:
         """The longest chunk of this kind so far (a decoder chunk: at least the longest encoder-only one)."""
