@@ -190,3 +190,84 @@ def test_proposal_children_apply_each_passing_proposal_alone(refiner):
 def test_proposal_children_at_threshold_zero_are_single_changes_too(refiner):
     ctx, _, truth = _proposal_context(refiner, 0.0)
     _check_single_changes(J._proposal_children(ctx, truth, 0.0), truth)
+
+
+def _with_completion_scores(monkeypatch, hw, extra_scores=None):
+    """Wrap the staged score table: a graph holding the completion regions (what the Add proposals
+    add: the region of the ``add-deletenet`` case and the small object) scores as the graph without
+    them plus 0.375 for the truth itself and plus 0.125 for any other graph."""
+    from rice_engine import tree as tree_mod
+
+    table = tree_mod.score_graphs
+    added = {_rect(hw, 100, 118, 90, 100).key, _rect(hw, 2, 14, 2, 14).key}
+    extra_scores = extra_scores or {}
+    truth_keys: list = []
+
+    def score_graphs(ctx, gs, scopes, expandable=True):
+        out = []
+        for g in gs:
+            if g.keyset in extra_scores:
+                out.append(extra_scores[g.keyset])
+            elif added <= g.keyset:
+                base = g.replace([m for m in g.masks if m.key not in added])
+                bonus = 0.375 if base.keyset == truth_keys[0] else 0.125
+                out.append(table(ctx, [base], [None])[0] + bonus)
+            else:
+                out.append(table(ctx, [g], [None])[0])
+        return out
+
+    monkeypatch.setattr(tree_mod, "score_graphs", score_graphs)
+    return truth_keys
+
+
+def test_prefers_truth_against_the_truth_completed_with_what_the_add_proposals_add(refiner, staged, monkeypatch,
+                                                                                   tmp_path):
+    """complete=True: the labels' column is unchanged; every candidate gets the completion regions too and
+    meets the completed truth (0.875 here, the candidates +0.125: only those below 0.75 win); the Add
+    proposal that is a completion region is no pair; the figure draws the regions."""
+    frames, _ = staged
+    params = RefineParams(threshold=0.25, **MARGINS)
+    plain = J.run_prefers_truth(refiner, frames, params, repeats=1, foreground="labels")
+    hw = frames[0][2].shape
+    truth_keys = _with_completion_scores(monkeypatch, hw)
+    truth_keys.append(SegGraph.from_labels(frames[0][2], 250).keyset)
+    fig = tmp_path / "sheet" / "completion.jpg"
+    r = J.run_prefers_truth(refiner, frames, params, repeats=1, foreground="labels", complete=True,
+                            completion_figure=fig)
+    for k, v in plain["kinds"].items():  # the figures against the labels as they are: the same
+        assert {x: r["kinds"][k][x] for x in v} == pytest.approx(v, nan_ok=True), k
+    want = {"split": 1.0, "merge": 1.0, "delete": 0.0, "add": 1.0, "splitnet": 1.0, "merge-splitnet": 1.0,
+            "deletenet": 0.0}
+    got = {k: v["truth_wins_strict_completed"] for k, v in r["kinds"].items() if v["completed_pairs"]}
+    assert got == want  # delete: 0.75 + 0.125 ties the completed truth, and a tie is no strict win
+    assert r["kinds"]["add-deletenet"]["completed_pairs"] == 0
+    assert r["overall"]["completed_pairs"] == 7 and r["overall"]["truth_wins_strict_completed"] == 5 / 7
+    assert r["overall"]["truth_wins_strict"] == plain["overall"]["truth_wins_strict"]
+    assert r["groups"]["f"]["overall"]["truth_wins_strict_completed"] == 5 / 7
+    assert r["groups"]["f"]["kinds"]["delete"]["truth_wins_strict_completed"] == 0.0
+    assert r["completion"] == {"figure": str(fig), "frames": 1, "regions": 2, "on_it": {"add-deletenet": 1}}
+    assert r["per_frame"][0]["completion"] == {"regions": 2, "pixels": 180 + 144, "truth_sgs": TRUTH + 0.375}
+    from PIL import Image
+
+    sheet = np.asarray(Image.open(fig).convert("RGB"))
+    assert sheet.shape[1] == 200 and (sheet < 200).any()  # one titled panel
+    md = "\n".join(J.markdown_prefers_truth(r))
+    assert "| split | 1 | 100.0 % | 0.0 % | 100.0 % (1) |" in md and "| delete | 1 | 100.0 % | 0.0 % | 0.0 % (1) |" in md
+    assert "**71.4 %** (7)" in md and "2 regions in 1 frames" in md and "1 Add proposals" in md
+    assert "strictly, against the completed truth" not in "\n".join(J.markdown_prefers_truth(plain))
+
+
+def test_a_false_positive_on_a_completed_region_is_no_pair_against_the_completion(refiner, staged, monkeypatch):
+    frames, _ = staged
+    hw = frames[0][2].shape
+    truth = SegGraph.from_labels(frames[0][2], 250)
+    on_it = truth.replace(list(truth.masks) + [_rect(hw, 95, 110, 80, 95, "add")])  # overlaps the completion
+    truth_keys = _with_completion_scores(monkeypatch, hw, {on_it.keyset: 0.3})
+    truth_keys.append(truth.keyset)
+    base = J.one_mistake
+    monkeypatch.setattr(J, "one_mistake", lambda g, kind, rng, **kw: on_it if kind == "add" else base(g, kind, rng, **kw))
+    r = J.run_prefers_truth(refiner, frames, RefineParams(threshold=0.25, **MARGINS), repeats=1,
+                            foreground="labels", complete=True)
+    assert r["kinds"]["add"]["pairs"] == 1 and r["kinds"]["add"]["truth_wins_strict"] == 1.0  # against the labels
+    assert r["kinds"]["add"]["completed_pairs"] == 0
+    assert r["completion"]["on_it"] == {"add": 1, "add-deletenet": 1} and r["completion"]["figure"] is None

@@ -300,6 +300,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="generalisation: keep every refinement's result here and reuse it (resumable)")
     g.add_argument("--report-only", action="store_true",
                    help="generalisation: refine nothing; report what --cache holds (the frames every preset has)")
+    g.add_argument("--repeats", type=int, default=3, metavar="N",
+                   help="prefers-truth: single mistakes of each kind per frame (default 3; more pairs, less noise "
+                        "in the per-video shares)")
+    g.add_argument("--complete-truth", action="store_true",
+                   help="prefers-truth: also score every pair against the truth completed with the regions "
+                        "DeleteNet would add, for labels that omit objects in view (YCB-Video labels 21 objects, "
+                        "not the keyboard beside them); the regions are drawn into "
+                        "prefers_truth_completion.jpg in the figures folder: check that they are objects. "
+                        "Not for complete labels (synthetic)")
     g.add_argument("--split-pool", type=int, default=1,
                    help="alternative cuts kept per mask (default 1: SplitNet's best cut only)")
     p.set_defaults(func=_run)
@@ -322,6 +331,12 @@ def _run_experiments(args: argparse.Namespace) -> int:
         print(f"rice eval: error: --experiment takes {','.join(EXPERIMENTS)} or all, and needs --data"
               + (f" (unknown: {bad})" if bad else ""), file=sys.stderr)
         return 2
+    if (args.complete_truth or args.repeats != 3) and "prefers-truth" not in names:
+        print("rice eval: error: --complete-truth and --repeats apply to --experiment prefers-truth", file=sys.stderr)
+        return 2
+    if args.repeats < 1:
+        print(f"rice eval: error: --repeats must be at least 1, got {args.repeats}", file=sys.stderr)
+        return 2
     figures_dir = figures_dir_for(args.weights, args.figures_dir)
     if "figures" in names and not figures_dir:
         if args.experiment != "all":
@@ -334,7 +349,8 @@ def _run_experiments(args: argparse.Namespace) -> int:
     out = run_experiments(names, args.data, args.format, weights=args.weights,
                           methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                           seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=figures_dir,
-                          foreground=args.foreground, holdouts=[h for h in args.holdout.split(",") if h.strip()],
+                          foreground=args.foreground, complete_truth=args.complete_truth,
+                          repeats=args.repeats, holdouts=[h for h in args.holdout.split(",") if h.strip()],
                           cache=args.cache, holdout_limit=args.holdout_limit, report_only=args.report_only, presets=[p.strip() for p in args.presets.split(",")] if args.presets else None,
                           params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
                                               merge_margin=args.merge_margin, delete_margin=args.delete_margin,

@@ -242,8 +242,8 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
                     methods: Sequence[str] = DEFAULT_METHODS, seeds: int = 5, limit: Optional[int] = None,
                     device: str = "auto", params: Optional[RefineParams] = None,
                     ablation_method: str = "uoisnet3d", figures_dir: Optional[str] = None,
-                    foreground: str = "estimate", holdouts: Sequence[str] = (),
-                    cache: Optional[Path] = None, presets: Optional[Sequence[str]] = None,
+                    foreground: str = "estimate", holdouts: Sequence[str] = (), complete_truth: bool = False,
+                    repeats: int = 3, cache: Optional[Path] = None, presets: Optional[Sequence[str]] = None,
                     holdout_limit: Optional[int] = None, report_only: bool = False) -> dict[str, Any]:
     from ..refiner import Refiner
 
@@ -264,7 +264,9 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
     if "prefers-truth" in names:
         from .judgement import run_prefers_truth
 
-        out["prefers-truth"] = run_prefers_truth(refiner, frames, params, foreground=foreground)
+        figure = Path(figures_dir) / "prefers_truth_completion.jpg" if complete_truth and figures_dir else None
+        out["prefers-truth"] = run_prefers_truth(refiner, frames, params, repeats=repeats, foreground=foreground,
+                                                 complete=complete_truth, completion_figure=figure)
     if "uncertainty" in names:
         from .uncertainty import reliability_figure, run_uncertainty
 
