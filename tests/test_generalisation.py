@@ -219,3 +219,19 @@ def test_every_preset_is_a_valid_set_of_rules():
         assert getattr(doubled, field) == pytest.approx(2 * getattr(shipped, field)), field
     assert doubled.add_margin == shipped.add_margin
     assert set(G.DEFAULT_PRESETS) <= set(G.PRESETS)
+
+
+@pytest.mark.parametrize("name", ["shipped+splits0.075", "shipped+splits0.1"])
+def test_the_split_margin_presets_raise_the_split_margin_alone(name):
+    """With the shipped weights, whose meta leaves the delete margin to follow the margin: only splits
+    need more (merges, deletes and adds as shipped, with either foreground)."""
+    from rice_engine import Refiner
+    from rice_engine.types import RefineParams
+
+    r = Refiner.load(device="cpu")
+    for estimated in (False, True):
+        shipped = r.resolve_params(RefineParams(), estimated_foreground=estimated)
+        preset = r.resolve_params(RefineParams(**G.PRESETS[name]), estimated_foreground=estimated)
+        ops = ("merge", "delete", "add")
+        assert {o: preset.margin_for(o) for o in ops} == {o: shipped.margin_for(o) for o in ops}
+        assert preset.margin_for("split") == G.PRESETS[name]["margin"] > shipped.margin_for("split")

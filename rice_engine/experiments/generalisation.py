@@ -58,6 +58,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "shipped+merges0.2+seams4": {"merge_margin": 0.2, "seam_weight": 4.0},  # for weights whose folds take merge margin 0.2
     # the outline term (boundary_evidence.unsupported_outlines) at the seam term's weight: not a weight of its own
     "shipped+outlines4": {"outline_weight": 4.0},
+    # a split must score this far above its parent (the checkpoint's 0.05 raised; merges, deletes and adds as they
+    # are): false splits of a good segmentation are the harm unseen scenes showed (#25), and SGS-Net's gain for
+    # a false split of the held-out shelf truth was +0.079 to +0.100 (session 21)
+    "shipped+splits0.075": {"margin": 0.075, "delete_margin": 0.05},  # the delete margin follows margin otherwise
+    "shipped+splits0.1": {"margin": 0.1, "delete_margin": 0.05},
     "paper": {**_PAPER, "min_cut_step": 0.0},  # the paper's rule, never fitted here
     "paper+surface+adds": {**_PAPER, "add_margin": 0.0, "min_cut_step": 0.01},  # ... with adds on the estimate
 }
