@@ -254,6 +254,7 @@ def test_prefers_truth_against_the_truth_completed_with_what_the_add_proposals_a
     md = "\n".join(J.markdown_prefers_truth(r))
     assert "| split | 1 | 100.0 % | 0.0 % | 100.0 % (1) |" in md and "| delete | 1 | 100.0 % | 0.0 % | 0.0 % (1) |" in md
     assert "**71.4 %** (7)" in md and "2 regions in 1 frames" in md and "1 Add proposals" in md
+    assert f"`{fig}`" in md
     assert "strictly, against the completed truth" not in "\n".join(J.markdown_prefers_truth(plain))
 
 
@@ -271,3 +272,4 @@ def test_a_false_positive_on_a_completed_region_is_no_pair_against_the_completio
     assert r["kinds"]["add"]["pairs"] == 1 and r["kinds"]["add"]["truth_wins_strict"] == 1.0  # against the labels
     assert r["kinds"]["add"]["completed_pairs"] == 0
     assert r["completion"]["on_it"] == {"add": 1, "add-deletenet": 1} and r["completion"]["figure"] is None
+    assert "no figure was written" in "\n".join(J.markdown_prefers_truth(r))

@@ -288,8 +288,9 @@ def markdown_prefers_truth(r: dict[str, Any]) -> list[str]:
               f"{completed(o, True)} |", ""]
     if done:
         c = r["completion"]
+        where = f"`{c['figure']}`" if c.get("figure") else "no figure was written: give a figures folder"
         lines += [f"The completed truth: {c['regions']} regions in {c['frames']} frames, added to the truth because "
-                  f"DeleteNet would add them (check that they are objects the labels lack: the completion figure). "
+                  f"DeleteNet would add them (check that they are objects the labels lack: {where}). "
                   f"Not pairs against it: {c['on_it'].get('add-deletenet', 0)} Add proposals, which are such "
                   f"regions (the completed truth's own parts), and {c['on_it'].get('add', 0)} random blobs that lie "
                   f"on one.", ""]
