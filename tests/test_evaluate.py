@@ -260,5 +260,7 @@ def test_a_candidates_pictures_never_replace_the_documented_ones(tmp_path, capsy
 def test_prefers_truth_options_need_their_experiment(tmp_path, capsys):
     rc = main(["eval", "--experiment", "sota", "--data", str(tmp_path), "--complete-truth"])
     assert rc == 2 and "--complete-truth" in capsys.readouterr().err
+    rc = main(["eval", "--experiment", "sota", "--data", str(tmp_path), "--repeats", "3"])
+    assert rc == 2 and "--repeats apply to" in capsys.readouterr().err
     rc = main(["eval", "--experiment", "prefers-truth", "--data", str(tmp_path), "--repeats", "0"])
     assert rc == 2 and "--repeats must be at least 1" in capsys.readouterr().err

@@ -300,7 +300,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="generalisation: keep every refinement's result here and reuse it (resumable)")
     g.add_argument("--report-only", action="store_true",
                    help="generalisation: refine nothing; report what --cache holds (the frames every preset has)")
-    g.add_argument("--repeats", type=int, default=3, metavar="N",
+    g.add_argument("--repeats", type=int, default=None, metavar="N",
                    help="prefers-truth: single mistakes of each kind per frame (default 3; more pairs, less noise "
                         "in the per-video shares)")
     g.add_argument("--complete-truth", action="store_true",
@@ -331,10 +331,10 @@ def _run_experiments(args: argparse.Namespace) -> int:
         print(f"rice eval: error: --experiment takes {','.join(EXPERIMENTS)} or all, and needs --data"
               + (f" (unknown: {bad})" if bad else ""), file=sys.stderr)
         return 2
-    if (args.complete_truth or args.repeats != 3) and "prefers-truth" not in names:
+    if (args.complete_truth or args.repeats is not None) and "prefers-truth" not in names:
         print("rice eval: error: --complete-truth and --repeats apply to --experiment prefers-truth", file=sys.stderr)
         return 2
-    if args.repeats < 1:
+    if args.repeats is not None and args.repeats < 1:
         print(f"rice eval: error: --repeats must be at least 1, got {args.repeats}", file=sys.stderr)
         return 2
     figures_dir = figures_dir_for(args.weights, args.figures_dir)
@@ -350,7 +350,7 @@ def _run_experiments(args: argparse.Namespace) -> int:
                           methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                           seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=figures_dir,
                           foreground=args.foreground, complete_truth=args.complete_truth,
-                          repeats=args.repeats, holdouts=[h for h in args.holdout.split(",") if h.strip()],
+                          repeats=3 if args.repeats is None else args.repeats, holdouts=[h for h in args.holdout.split(",") if h.strip()],
                           cache=args.cache, holdout_limit=args.holdout_limit, report_only=args.report_only, presets=[p.strip() for p in args.presets.split(",")] if args.presets else None,
                           params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
                                               merge_margin=args.merge_margin, delete_margin=args.delete_margin,
