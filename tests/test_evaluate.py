@@ -264,3 +264,29 @@ def test_prefers_truth_options_need_their_experiment(tmp_path, capsys):
     assert rc == 2 and "--repeats apply to" in capsys.readouterr().err
     rc = main(["eval", "--experiment", "prefers-truth", "--data", str(tmp_path), "--repeats", "0"])
     assert rc == 2 and "--repeats must be at least 1" in capsys.readouterr().err
+
+
+def test_prefers_truth_options_reach_the_experiment(ycbv_root: Path, tmp_path: Path, monkeypatch):
+    """--complete-truth, --repeats and the figures folder arrive as run_prefers_truth's arguments; the
+    completion figure's place is <figures>/prefers_truth_completion.jpg, and none without the option."""
+    from rice_engine.experiments import judgement
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake(refiner, frames, params, **kw):
+        seen.append(kw)
+        raise Stop
+
+    monkeypatch.setattr(judgement, "run_prefers_truth", fake)
+    base = ["eval", "--experiment", "prefers-truth", "--data", str(ycbv_root), "--format", "ycbv", "--limit", "1",
+            "--figures-dir", str(tmp_path)]
+    with pytest.raises(Stop):
+        main(base + ["--complete-truth", "--repeats", "7"])
+    with pytest.raises(Stop):
+        main(base)
+    assert seen[0]["complete"] is True and seen[0]["repeats"] == 7
+    assert seen[0]["completion_figure"] == tmp_path / "prefers_truth_completion.jpg"
+    assert seen[1]["complete"] is False and seen[1]["repeats"] == 3 and seen[1]["completion_figure"] is None

@@ -234,6 +234,9 @@ def test_prefers_truth_against_the_truth_completed_with_what_the_add_proposals_a
     fig = tmp_path / "sheet" / "completion.jpg"
     r = J.run_prefers_truth(refiner, frames, params, repeats=1, foreground="labels", complete=True,
                             completion_figure=fig)
+    assert r["spearman"] == plain["spearman"] or np.isnan(plain["spearman"])
+    for a, b in zip(r["per_frame"], plain["per_frame"]):
+        assert a["candidates"] == b["candidates"] and a["truth_sgs"] == b["truth_sgs"]
     for k, v in plain["kinds"].items():  # the figures against the labels as they are: the same
         assert {x: r["kinds"][k][x] for x in v} == pytest.approx(v, nan_ok=True), k
     want = {"split": 1.0, "merge": 1.0, "delete": 0.0, "add": 1.0, "splitnet": 1.0, "merge-splitnet": 1.0,
@@ -250,12 +253,31 @@ def test_prefers_truth_against_the_truth_completed_with_what_the_add_proposals_a
     from PIL import Image
 
     sheet = np.asarray(Image.open(fig).convert("RGB"))
-    assert sheet.shape[1] == 200 and (sheet < 200).any()  # one titled panel
+    assert sheet.shape[1] == 200 and (sheet < 200).any()  # one titled panel, not the blank page
+    assert J.run_prefers_truth(refiner, frames, params, repeats=1, foreground="labels",
+                               completion_figure=tmp_path / "none.jpg")  # complete off: no figure
+    assert not (tmp_path / "none.jpg").exists()
     md = "\n".join(J.markdown_prefers_truth(r))
     assert "| split | 1 | 100.0 % | 0.0 % | 100.0 % (1) |" in md and "| delete | 1 | 100.0 % | 0.0 % | 0.0 % (1) |" in md
     assert "**71.4 %** (7)" in md and "2 regions in 1 frames" in md and "1 Add proposals" in md
     assert f"`{fig}`" in md
     assert "strictly, against the completed truth" not in "\n".join(J.markdown_prefers_truth(plain))
+    # a second group: the per-group table too; every table row has its header's number of cells
+    two = frames + [("g/1", frames[0][1], frames[0][2])]
+    for complete in (False, True):
+        md = J.markdown_prefers_truth(J.run_prefers_truth(refiner, two, params, repeats=1, foreground="labels",
+                                                          complete=complete))
+        assert any(line.startswith("| g |") for line in md)
+        tables, cells = 0, None
+        for line in md:
+            if not line.startswith("|"):
+                cells = None
+                continue
+            n = line.count("|")
+            if cells is None:
+                cells, tables = n, tables + 1
+            assert n == cells, (complete, line)
+        assert tables == 2
 
 
 def test_a_false_positive_on_a_completed_region_is_no_pair_against_the_completion(refiner, staged, monkeypatch):
@@ -273,3 +295,29 @@ def test_a_false_positive_on_a_completed_region_is_no_pair_against_the_completio
     assert r["kinds"]["add"]["completed_pairs"] == 0
     assert r["completion"]["on_it"] == {"add": 1, "add-deletenet": 1} and r["completion"]["figure"] is None
     assert "no figure was written" in "\n".join(J.markdown_prefers_truth(r))
+
+
+def test_completing_the_truth_keeps_the_labels_candidates_with_the_real_mistakes_and_networks(refiner, monkeypatch):
+    """Without stand-ins for the mistakes or the judge (untrained networks, a foreground with an uncovered
+    patch, so Add proposes a region): the same random draws, so the same candidates and, but for float
+    rounding, the same scores with and without ``complete``; every labels pair is a completed pair or
+    counted apart."""
+    frame, gt = box_scene()
+    fg = gt > 0
+    fg[2:24, 2:62] = True  # an uncovered region for the Add op
+    monkeypatch.setattr(J, "frame_foreground", lambda kind, g: fg)
+    frames = [("v/1", frame, gt), ("w/1", frame, gt)]
+    params = RefineParams(threshold=0.01, min_size=30)  # every proposal of the random networks passes
+    plain = J.run_prefers_truth(refiner, frames, params, repeats=2, foreground="labels", seed=3)
+    full = J.run_prefers_truth(refiner, frames, params, repeats=2, foreground="labels", seed=3, complete=True)
+    # the completed graphs join the encodings' batches, which moves a score by float rounding only (6e-8 here)
+    for fa, fb in zip(full["per_frame"], plain["per_frame"]):
+        assert [c["kind"] for c in fa["candidates"]] == [c["kind"] for c in fb["candidates"]]
+        assert [c["true"] for c in fa["candidates"]] == [c["true"] for c in fb["candidates"]]
+        assert [c["sgs"] for c in fa["candidates"]] == pytest.approx([c["sgs"] for c in fb["candidates"]], abs=1e-5)
+    assert full["spearman"] == pytest.approx(plain["spearman"], abs=1e-6)
+    for k, v in plain["kinds"].items():
+        assert {x: full["kinds"][k][x] for x in v} == pytest.approx(v, nan_ok=True, abs=1e-5), k
+    assert full["completion"]["regions"] >= 2 and full["completion"]["on_it"]["add-deletenet"] >= 2
+    n = sum(v["completed_pairs"] for v in full["kinds"].values())
+    assert n + sum(full["completion"]["on_it"].values()) == full["overall"]["pairs"]

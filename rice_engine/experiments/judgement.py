@@ -26,12 +26,15 @@ between the judge's score and the true 0.8·F + 0.2·F@.75 is reported too.
 YCB-Video labels its 21 objects, not the keyboard, monitor, mouse or cable beside them. Against such
 labels an unseen-object judge is right to score an Add of the keyboard above the "truth", and a
 truth that leaves real objects in the background scores low, which compresses every other pair.
-With ``complete`` each frame's truth is also *completed*: the Add proposals that DeleteNet scores at
-the threshold or above (the regions the search itself would consider adding) are added to it, and
+With ``complete`` each frame's truth is also *completed*: the regions of the Add proposals that
+DeleteNet scores at the threshold or above (the Add op's candidates that reach the search; whether it
+accepts one is the add margin's business, 1.0 on the estimated foreground for the shipped weights) are
+added to it, and
 every candidate is scored a second time with the same regions added, against the completed truth.
 The completion is a proposal that a person must check: ``completion_figure`` draws every frame's
 added regions. Both figures are reported; the candidates are the same for both (the labels' figures
-equal those of a run without ``complete``). Two kinds of pair have no completed twin and are counted
+are those of a run without ``complete``, but for float rounding: the completed graphs join the
+encodings' batches, which can move a score by about 1e-7). Two kinds of pair have no completed twin and are counted
 apart: an Add proposal, whose region is part of the completion, and a random blob that lies on a
 completed region. Do not use it where the labels are complete (the synthetic
 splits): there the added regions are mistakes.
@@ -147,7 +150,7 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
         all_sgs += sgs.tolist()
         all_true += true.tolist()
         row = {"frame": name, "truth_sgs": float(sgs[0]), "truth_true": float(true[0]), "candidates": []}
-        if extra and completion_figure is not None:
+        if extra and completion_figure is not None:  # extra is empty without complete
             sheet.append((name, frame.rgb, truth.hw, extra))
         if extra:
             row["completion"] = {"regions": len(extra), "pixels": int(sum(m.area for m in extra)),
@@ -172,7 +175,7 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
                 strict_c[kind].append(wc)
                 by_group_c.setdefault(group, {}).setdefault(kind, []).append(wc)
         per_frame.append(row)
-    if completion_figure is not None:
+    if complete and completion_figure is not None:
         _draw_completion(sheet, Path(completion_figure))
     from scipy.stats import spearmanr
 
