@@ -254,8 +254,8 @@ def test_prefers_truth_against_the_truth_completed_with_what_the_add_proposals_a
 
     sheet = np.asarray(Image.open(fig).convert("RGB"))
     assert sheet.shape[1] == 200 and (sheet < 200).any()  # one titled panel, not the blank page
-    assert J.run_prefers_truth(refiner, frames, params, repeats=1, foreground="labels",
-                               completion_figure=tmp_path / "none.jpg")  # complete off: no figure
+    J.run_prefers_truth(refiner, frames, params, repeats=1, foreground="labels",
+                        completion_figure=tmp_path / "none.jpg")  # complete off: no figure
     assert not (tmp_path / "none.jpg").exists()
     md = "\n".join(J.markdown_prefers_truth(r))
     assert "| split | 1 | 100.0 % | 0.0 % | 100.0 % (1) |" in md and "| delete | 1 | 100.0 % | 0.0 % | 0.0 % (1) |" in md

@@ -74,16 +74,10 @@ def _proposal_children(ctx, g, threshold: float) -> list[tuple[str, Any]]:
 
 
 def _completion(proposals: list[tuple[str, Any]], truth) -> list:
-    """The masks that the truth's Add proposals (``add-deletenet`` children) add: disjoint, in order."""
+    """The masks that the truth's Add proposals (``add-deletenet`` children) add, in order: one each, and
+    disjoint (``add_candidates`` are)."""
     keys = {m.key for m in truth.masks}
-    out, seen = [], set()
-    for kind, child in proposals:
-        if kind == "add-deletenet":
-            for m in child.masks:
-                if m.key not in keys and m.key not in seen:
-                    out.append(m)
-                    seen.add(m.key)
-    return out
+    return [m for kind, child in proposals if kind == "add-deletenet" for m in child.masks if m.key not in keys]
 
 
 def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, repeats: int = 3,
@@ -150,9 +144,9 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
         all_sgs += sgs.tolist()
         all_true += true.tolist()
         row = {"frame": name, "truth_sgs": float(sgs[0]), "truth_true": float(true[0]), "candidates": []}
-        if extra and completion_figure is not None:  # extra is empty without complete
-            sheet.append((name, frame.rgb, truth.hw, extra))
-        if extra:
+        if extra:  # empty without complete
+            if completion_figure is not None:
+                sheet.append((name, frame.rgb, truth.hw, extra))
             row["completion"] = {"regions": len(extra), "pixels": int(sum(m.area for m in extra)),
                                  "truth_sgs": float(sgs_all[len(cands) + 1])}
         group = name.split("/")[0]
@@ -225,14 +219,12 @@ def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, re
 def _draw_completion(sheet, path: Path, per_row: int = 6, width: int = 200) -> None:
     """The frames' completed regions over their images, ``per_row`` titled panels a row (a white
     page when no frame has one)."""
-    import cv2
-
+    from ..image_io import encode_rgb
     from ..viz import overlay, panels
 
     def save(img: np.ndarray) -> None:  # a photo sheet: JPEG (a PNG of 33 frames is 6 MB)
         path.parent.mkdir(parents=True, exist_ok=True)
-        if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85]):
-            raise OSError(f"could not write {path}")
+        path.write_bytes(encode_rgb(img, ".jpg", quality=85))
 
     if not sheet:
         save(np.full((48, width, 3), 255, np.uint8))
