@@ -20,9 +20,10 @@ and summarises it per mask (a node) and per touching pair (an edge):
   touching masks) no surface evidence supports, per mask: the seam term the search may weigh
   beside SGS-Net's score (``RefineParams.seam_weight``);
 - ``BoundaryEvidence.unsupported_outlines``: how much of the masks' outlines against the uncovered
-  background no surface evidence supports, per mask: an object stands off the table or wall behind
-  it (a depth step) or meets it at a concave crease, while a false positive on a textured table is
-  a patch of the table (the outline term, ``RefineParams.outline_weight``);
+  background (off the search's foreground, when it has one) no surface evidence supports, per
+  mask: an object stands off the table or wall behind it (a depth step) or meets it at a concave
+  crease, while a false positive on a textured table is a patch of the table (the outline term,
+  ``RefineParams.outline_weight``);
 - ``BoundaryEvidence.crops``: the map under network crops, for SplitNet (``cfg.split_geo``), whose
   proposals and merge seams then follow the surfaces too.
 
@@ -161,6 +162,7 @@ class BoundaryEvidence:
         # per touching pair: (share of the shared band the map can see, share of that part with evidence > 0.5)
         self._measured: dict[tuple[bytes, bytes], tuple[float, float]] = {}
         self._measurable: Optional[np.ndarray] = None
+        self._fg: Optional[tuple[np.ndarray, np.ndarray]] = None  # a foreground and its grown copy (``_near``)
         self._maxed: dict[int, np.ndarray] = {}  # the map max-filtered k × k, for crops (k = 1, 2, 4, 8)
         # per mask: its window, bits, the ring just outside it and the size of its whole outline band
         self._rings: dict[bytes, tuple[tuple[slice, slice], np.ndarray, np.ndarray, int]] = {}
@@ -217,7 +219,7 @@ class BoundaryEvidence:
                 total += (1.0 - seam_support(share, float(f[2]))) * measured * min(float(f[3]), 1.0)
         return total / len(g.masks)
 
-    def unsupported_outlines(self, g) -> float:
+    def unsupported_outlines(self, g, foreground: Optional[np.ndarray] = None) -> float:
         """Σ (1 − support) × measured over the masks of ``g`` (a ``SegGraph``), over their number. A mask's
         outline here is the boundary band it shares with the uncovered pixels of ``g`` (``BAND_PX`` deep on
         both sides; boundaries with other masks are seams, ``unsupported_seams``); measured: the part of it
@@ -225,13 +227,29 @@ class BoundaryEvidence:
         so a sliver of background between neighbours counts little; support: ``seam_support`` of the share
         of the measured part with evidence above 0.5. An object meets the background at a depth step or a
         crease along much of its outline (0 for it, or where there is no depth to tell); a blob on a flat
-        textured table has neither (close to 1)."""
+        textured table has neither (close to 1).
+
+        ``foreground`` (bool H×W, the search's: the caller's or the table-plane estimate): only the outline more
+        than ``BAND_PX`` off it counts. Uncovered foreground is an object's part that no mask holds yet (a
+        fragment meets its uncovered rest along one smooth surface), and a mask cut from the foreground (the Add
+        op's regions) has the foreground's edge for an outline, a few px off the object's own step: neither is a
+        patch of background, and counting them took every Add of a missed object down (session 23)."""
         if not g.masks:
             return 0.0
         labels = g.labels
-        return sum(self._outline(m, labels) for m in g.masks) / len(g.masks)
+        outside = labels == 0
+        if foreground is not None:
+            outside &= ~self._near(foreground)
+        return sum(self._outline(m, outside) for m in g.masks) / len(g.masks)
 
-    def _outline(self, m: Mask, labels: np.ndarray) -> float:
+    def _near(self, foreground: np.ndarray) -> np.ndarray:
+        """``foreground`` grown by ``BAND_PX`` (cached for the last one seen: a search has one)."""
+        if self._fg is None or self._fg[0] is not foreground:
+            self._fg = (foreground, cv2.dilate(np.asarray(foreground, bool).astype(np.uint8), _kernel(BAND_PX)) > 0)
+        return self._fg[1]
+
+    def _outline(self, m: Mask, outside: np.ndarray) -> float:
+        """``m``'s unsupported outline against the ``outside`` pixels (bool H×W: the uncovered background)."""
         ring = self._rings.get(m.key)
         if ring is None:
             win = _window(self.hw, m.box, BAND_PX + 1)
@@ -239,7 +257,7 @@ class BoundaryEvidence:
             around = (cv2.dilate(bits, _kernel(BAND_PX)) > 0) & ~bits.astype(bool)
             ring = self._rings[m.key] = (win, bits.astype(bool), around, int(np.count_nonzero(_inner_band(bits, around))))
         win, bits, around, n_band = ring
-        out = around & (labels[win] == 0)
+        out = around & outside[win]
         key = (m.key, np.packbits(out).tobytes())
         hit = self._outlines.get(key)
         if hit is None:

@@ -72,7 +72,7 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     ``params.seam_weight`` w > 0 each score is σ(logit(s) − w · u), u the graph's unsupported seams per
     mask (``BoundaryEvidence.unsupported_seams``): surface evidence weighed beside SGS-Net; with
     ``params.outline_weight`` w' > 0 it also loses w' · the unsupported outlines per mask
-    (``BoundaryEvidence.unsupported_outlines``).
+    (``BoundaryEvidence.unsupported_outlines``: the outline more than 3 px off ``ctx.foreground``).
     ``expandable=False``: the search will never expand these graphs (they come from its last
     iteration), so nothing is prepared for their operations."""
     enc = ctx.enc
@@ -122,9 +122,10 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     w, wo = ctx.params.seam_weight or 0.0, ctx.params.outline_weight or 0.0
     if w > 0 or wo > 0:
         t = time.perf_counter()
-        terms = [(wt, f) for wt, f in ((w, enc.evidence.unsupported_seams), (wo, enc.evidence.unsupported_outlines))
-                 if wt > 0]
-        logit = logit - torch.tensor([sum(wt * f(g) for wt, f in terms) for g in graphs], dtype=logit.dtype)
+        ev, fg = enc.evidence, ctx.foreground
+        logit = logit - torch.tensor([(w * ev.unsupported_seams(g) if w > 0 else 0.0)
+                                      + (wo * ev.unsupported_outlines(g, fg) if wo > 0 else 0.0) for g in graphs],
+                                     dtype=logit.dtype)
         enc.add_time("evidence", time.perf_counter() - t)
     return [float(x) for x in torch.sigmoid(logit).numpy()]
 

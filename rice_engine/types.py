@@ -333,8 +333,10 @@ class RefineParams:
     # (boundary_evidence.unsupported_outlines)
     outline_weight: Optional[float] = _param(None, "float", "SGS-Net's score is taken down by this much (logit "
                                              "units) per unit of unsupported outline per mask: boundaries between "
-                                             "a mask and the uncovered background with no depth step or crease "
-                                             "along them, as a blob on a textured table has (0 = off)",
+                                             "a mask and the uncovered background (more than 3 px off the search's "
+                                             "foreground, whose uncovered part is objects still to add) with no "
+                                             "depth step or crease along them, as a blob on a textured table has "
+                                             "(0 = off)",
                                              lo=0, hi=100, source="checkpoint", fallback=0.0, operating_point=True)
     # a hole in the depth image (a sensor's shadow beside an object) is no object (ops.add.MIN_SEEN)
     add_min_seen: float = _param(0.1, "float", "Add candidates need depth on at least this share of their pixels "

@@ -85,8 +85,48 @@ def test_a_sliver_of_background_between_neighbours_counts_little():
     ring = rect(40, 90, 90, 150) & ~inner
     ring[50:80, 140:144] = False  # the gap: table between the mask and its neighbour on the right
     g = SegGraph.from_labels(labels_of(inner, ring), 250, 10)
-    u_inner = ev._outline(g.masks[0], g.labels)
+    u_inner = ev._outline(g.masks[0], g.labels == 0)
     assert 0.0 < u_inner < 0.35
+
+
+def test_an_outline_counts_only_off_the_foreground():
+    """With the search's foreground, only the outline that stands off it (more than ``BAND_PX``) is measured.
+    Uncovered foreground is an object's part that no mask holds yet, and a mask cut from the foreground (the Add
+    op's regions) has the foreground's edge for an outline, a few px off the object's own: neither is a patch of
+    background. A fragment of a patch of table, beside its uncovered rest in the foreground, counts only its
+    other sides; inside the foreground it counts nothing; a blob on the table away from the foreground counts as
+    it does without one. Without a foreground (or an empty one) every uncovered pixel is background."""
+    ev = evidence(scene())
+    left = PATCH.copy()
+    left[:, 122:] = False
+    frag = SegGraph.from_labels(labels_of(left), 250, 10)
+    u_bg = ev.unsupported_outlines(frag)
+    assert u_bg > 0.9
+    assert ev.unsupported_outlines(frag, None) == u_bg
+    assert ev.unsupported_outlines(frag, np.zeros((H, W), bool)) == u_bg
+    u_rest = ev.unsupported_outlines(frag, PATCH & ~left)  # its rest: foreground, uncovered
+    assert 0.45 < u_rest < 0.85  # about three of its four sides
+    assert ev.unsupported_outlines(frag, PATCH) == 0.0  # the fragment lies in the foreground: all its outline does
+    blob = SegGraph.from_labels(labels_of(rect(106, 20, 118, 80)), 250, 10)  # on the table, away from the patch
+    assert ev.unsupported_outlines(blob, PATCH) == pytest.approx(ev.unsupported_outlines(blob))
+    assert ev.unsupported_outlines(blob) > 0.5  # (its bottom side lies within the image edge's unmeasured rim)
+
+
+def test_the_search_weighs_the_outline_against_its_foreground(random_nets):
+    """``score_graphs`` takes the outline term against the uncovered pixels away from ``ctx.foreground``."""
+    z = scene()
+    left = PATCH.copy()
+    left[:, 122:] = False
+    frag = SegGraph.from_labels(labels_of(left), 250, 10)
+    ev = evidence(z)
+    s0 = score_with(random_nets, z, [frag], outline_weight=0.0)[0]
+    logit = np.log(s0 / (1 - s0))
+    for fg in (None, PATCH & ~left):
+        s4 = score_with(random_nets, z, [frag], foreground=fg, outline_weight=4.0)[0]
+        assert s4 == pytest.approx(1 / (1 + np.exp(-(logit - 4.0 * ev.unsupported_outlines(frag, fg)))), rel=1e-4)
+    assert score_with(random_nets, z, [frag], foreground=PATCH & ~left, outline_weight=4.0)[0] > \
+        score_with(random_nets, z, [frag], outline_weight=4.0)[0]
+    assert score_with(random_nets, z, [frag], foreground=PATCH, outline_weight=4.0)[0] == pytest.approx(s0, rel=1e-6)
 
 
 def _scores(nets, z: np.ndarray, graphs, w: float) -> list[float]:

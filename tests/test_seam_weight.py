@@ -10,6 +10,8 @@ a print that SGS-Net alone would keep.
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 import pytest
 import torch
@@ -103,8 +105,9 @@ def test_a_seam_at_the_image_edge_is_measured_only_inside_the_image():
     assert ev.measured_share(a, b) < 1.0  # the rows within MEASURE_PX of the edge are not measured
 
 
-def score_with(nets, z: np.ndarray, graphs, **params) -> list[float]:
-    """``score_graphs`` of ``graphs`` on a grey image over depth ``z``, under ``RefineParams(**params)``."""
+def score_with(nets, z: np.ndarray, graphs, foreground: Optional[np.ndarray] = None, **params) -> list[float]:
+    """``score_graphs`` of ``graphs`` on a grey image over depth ``z``, under ``RefineParams(**params)``, with the
+    search's ``foreground``."""
     from rice_engine.encoding import FrameEncoder
     from rice_engine.tree import score_graphs
 
@@ -114,6 +117,7 @@ def score_with(nets, z: np.ndarray, graphs, **params) -> list[float]:
     ctx = Ctx()
     ctx.enc = FrameEncoder(nets, np.full((H, W, 3), 128, np.uint8), cloud(z), device=torch.device("cpu"))
     ctx.params = RefineParams(**params)
+    ctx.foreground = foreground
     return score_graphs(ctx, graphs, [None] * len(graphs), expandable=False)
 
 
