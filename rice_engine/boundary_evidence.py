@@ -20,7 +20,7 @@ and summarises it per mask (a node) and per touching pair (an edge):
   touching masks) no surface evidence supports, per mask: the seam term the search may weigh
   beside SGS-Net's score (``RefineParams.seam_weight``);
 - ``BoundaryEvidence.unsupported_outlines``: how much of the masks' outlines against the uncovered
-  background (off the search's foreground, when it has one) no surface evidence supports, per
+  background (more than ``BAND_PX`` off the search's foreground, when it has one) no surface evidence supports, per
   mask: an object stands off the table or wall behind it (a depth step) or meets it at a concave
   crease, while a false positive on a textured table is a patch of the table (the outline term,
   ``RefineParams.outline_weight``);
@@ -162,7 +162,7 @@ class BoundaryEvidence:
         # per touching pair: (share of the shared band the map can see, share of that part with evidence > 0.5)
         self._measured: dict[tuple[bytes, bytes], tuple[float, float]] = {}
         self._measurable: Optional[np.ndarray] = None
-        self._fg: Optional[tuple[np.ndarray, np.ndarray]] = None  # a foreground and its grown copy (``_near``)
+        self._fg: Optional[tuple[np.ndarray, np.ndarray]] = None  # a foreground and what lies off it (``_far``)
         self._maxed: dict[int, np.ndarray] = {}  # the map max-filtered k × k, for crops (k = 1, 2, 4, 8)
         # per mask: its window, bits, the ring just outside it and the size of its whole outline band
         self._rings: dict[bytes, tuple[tuple[slice, slice], np.ndarray, np.ndarray, int]] = {}
@@ -237,19 +237,21 @@ class BoundaryEvidence:
         if not g.masks:
             return 0.0
         labels = g.labels
-        outside = labels == 0
-        if foreground is not None:
-            outside &= ~self._near(foreground)
-        return sum(self._outline(m, outside) for m in g.masks) / len(g.masks)
+        far = None if foreground is None else self._far(foreground)
+        return sum(self._outline(m, labels, far) for m in g.masks) / len(g.masks)
 
-    def _near(self, foreground: np.ndarray) -> np.ndarray:
-        """``foreground`` grown by ``BAND_PX`` (cached for the last one seen: a search has one)."""
-        if self._fg is None or self._fg[0] is not foreground:
-            self._fg = (foreground, cv2.dilate(np.asarray(foreground, bool).astype(np.uint8), _kernel(BAND_PX)) > 0)
-        return self._fg[1]
+    def _far(self, foreground: np.ndarray) -> np.ndarray:
+        """bool H×W: more than ``BAND_PX`` off ``foreground`` (cached for the last foreground seen: a search has
+        one)."""
+        hit = self._fg
+        if hit is None or hit[0] is not foreground:
+            near = cv2.dilate(np.asarray(foreground, bool).astype(np.uint8), _kernel(BAND_PX)) > 0
+            hit = self._fg = (foreground, ~near)
+        return hit[1]
 
-    def _outline(self, m: Mask, outside: np.ndarray) -> float:
-        """``m``'s unsupported outline against the ``outside`` pixels (bool H×W: the uncovered background)."""
+    def _outline(self, m: Mask, labels: np.ndarray, far: Optional[np.ndarray] = None) -> float:
+        """``m``'s unsupported outline against the uncovered pixels of ``labels`` (0), only those of them in
+        ``far`` (bool H×W: more than ``BAND_PX`` off the search's foreground) when given."""
         ring = self._rings.get(m.key)
         if ring is None:
             win = _window(self.hw, m.box, BAND_PX + 1)
@@ -257,7 +259,9 @@ class BoundaryEvidence:
             around = (cv2.dilate(bits, _kernel(BAND_PX)) > 0) & ~bits.astype(bool)
             ring = self._rings[m.key] = (win, bits.astype(bool), around, int(np.count_nonzero(_inner_band(bits, around))))
         win, bits, around, n_band = ring
-        out = around & outside[win]
+        out = around & (labels[win] == 0)
+        if far is not None:
+            out &= far[win]
         key = (m.key, np.packbits(out).tobytes())
         hit = self._outlines.get(key)
         if hit is None:

@@ -72,7 +72,7 @@ def score_graphs(ctx: OpContext, graphs: list[SegGraph], scopes: list[Optional[d
     ``params.seam_weight`` w > 0 each score is σ(logit(s) − w · u), u the graph's unsupported seams per
     mask (``BoundaryEvidence.unsupported_seams``): surface evidence weighed beside SGS-Net; with
     ``params.outline_weight`` w' > 0 it also loses w' · the unsupported outlines per mask
-    (``BoundaryEvidence.unsupported_outlines``: the outline more than 3 px off ``ctx.foreground``).
+    (``BoundaryEvidence.unsupported_outlines``: the outline more than ``BAND_PX`` off ``ctx.foreground``).
     ``expandable=False``: the search will never expand these graphs (they come from its last
     iteration), so nothing is prepared for their operations."""
     enc = ctx.enc

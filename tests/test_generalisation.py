@@ -180,6 +180,9 @@ def test_run_on_real_weights_is_resumable_and_reported(tmp_path):
         with pytest.raises(AssertionError, match="refined although cached"):
             G.run_generalisation(NoRefine(), frames, "boxes", replace(base, **other_rule), presets=("shipped", "paper"),
                                  methods=methods, cache=cache)
+    # … and a base that turns the outline term on says what the term measures (its earlier definition's records differ)
+    assert G.model_key(refiner, replace(base, outline_weight=4.0)).endswith(
+        f"|outline_weight=4.0|outline_measure={G.OUTLINE_MEASURE}")
 
 
 def test_update_checkpoint_meta_changes_the_rule_and_nothing_else(tmp_path):
@@ -210,7 +213,10 @@ def test_every_preset_is_a_valid_set_of_rules():
 
     for name, rules in G.PRESETS.items():
         replace(RefineParams(), **rules)  # raises on an unknown field
-        assert json.loads(G.rules_of(name)) == rules
+        key = json.loads(G.rules_of(name))
+        # records of the outline term carry what it measures, so that those of its earlier definition are not reused
+        assert key.pop("outline_measure", None) == (G.OUTLINE_MEASURE if rules.get("outline_weight") else None)
+        assert key == rules
     from rice_engine import Refiner
 
     shipped = Refiner.load(device="cpu").resolve_params(RefineParams())

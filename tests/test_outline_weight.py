@@ -85,7 +85,7 @@ def test_a_sliver_of_background_between_neighbours_counts_little():
     ring = rect(40, 90, 90, 150) & ~inner
     ring[50:80, 140:144] = False  # the gap: table between the mask and its neighbour on the right
     g = SegGraph.from_labels(labels_of(inner, ring), 250, 10)
-    u_inner = ev._outline(g.masks[0], g.labels == 0)
+    u_inner = ev._outline(g.masks[0], g.labels)
     assert 0.0 < u_inner < 0.35
 
 
@@ -107,6 +107,10 @@ def test_an_outline_counts_only_off_the_foreground():
     u_rest = ev.unsupported_outlines(frag, PATCH & ~left)  # its rest: foreground, uncovered
     assert 0.45 < u_rest < 0.85  # about three of its four sides
     assert ev.unsupported_outlines(frag, PATCH) == 0.0  # the fragment lies in the foreground: all its outline does
+    # a foreground beside its left side: within BAND_PX of that side it hides it, 8 px off it hides nothing
+    assert ev.unsupported_outlines(frag, rect(40, 96, 90, 100)) < u_bg - 0.1
+    assert ev.unsupported_outlines(frag, rect(40, 88, 90, 92)) == u_bg
+    assert ev.unsupported_outlines(frag, (PATCH & ~left).astype(np.uint8)) == u_rest  # a 0/1 mask reads as bool
     blob = SegGraph.from_labels(labels_of(rect(106, 20, 118, 80)), 250, 10)  # on the table, away from the patch
     assert ev.unsupported_outlines(blob, PATCH) == pytest.approx(ev.unsupported_outlines(blob))
     assert ev.unsupported_outlines(blob) > 0.5  # (its bottom side lies within the image edge's unmeasured rim)
@@ -196,3 +200,25 @@ def test_the_search_deletes_a_patch_of_table_that_sgsnet_alone_keeps(random_nets
     assert len(np.unique(alone.labels[alone.labels > 0])) == 2  # SGS-Net alone keeps the patch
     kept = np.unique(weighed.labels[weighed.labels > 0])
     assert len(kept) == 1 and np.array_equal(weighed.labels > 0, BOX)  # the patch deleted, the box kept
+
+
+def test_a_search_without_the_add_op_measures_off_the_table_plane_estimate(random_nets):
+    """Without a caller's foreground the search measures the outline off the engine's table-plane estimate, with
+    the Add op or without it (``Score`` always does): a piece of the box's flat top, the rest of the box
+    uncovered, is no patch of table, so the term leaves the root's score as SGS-Net gives it; measured against
+    every uncovered pixel it would take it down."""
+    from rice_engine import Refiner
+
+    r = Refiner(random_nets, torch.device("cpu"), "test-random")
+    z = scene()
+    frame = Frame(np.full((H, W, 3), 128, np.uint8), depth=z, intrinsics=Intrinsics(fx=F, fy=F, cx=W / 2, cy=H / 2))
+    piece = rect(45, 35, 65, 55)  # 10 px or more inside the box's edges
+    assert r._estimate_foreground(cloud(z), valid_of(cloud(z)))[BOX].all()  # the box stands off the plane
+    assert evidence(z).unsupported_outlines(SegGraph.from_labels(labels_of(piece), 250, 10)) > 0.9
+
+    def root(w: float, ops: tuple) -> float:
+        p = RefineParams(outline_weight=w, seam_weight=0.0, ops=ops, iterations=0, seed=0)
+        return r.refine(frame, labels_of(piece), params=p, keep_tree=True).tree.nodes[0].score
+
+    for ops in (("delete",), ("delete", "add")):
+        assert root(4.0, ops) == pytest.approx(root(0.0, ops), rel=1e-6), ops

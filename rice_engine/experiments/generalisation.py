@@ -99,8 +99,18 @@ class Record:
         return (self.dataset, self.frame, self.preset, self.method, self.foreground, self.rules, self.model)
 
 
+# what the outline term measures, in the cache keys of records made with it on (a preset's rules or the base's):
+# since session 23 only the outline more than BAND_PX off the search's foreground; records of the whole outline
+# (sessions 18–22) carry no such key and are not reused
+OUTLINE_MEASURE = "off-foreground"
+
+
 def rules_of(preset: str) -> str:
-    return json.dumps(PRESETS[preset], sort_keys=True)
+    """The cache key of a preset's rules: the preset, and ``OUTLINE_MEASURE`` when it turns the outline term on."""
+    rules = dict(PRESETS[preset])
+    if rules.get("outline_weight"):
+        rules["outline_measure"] = OUTLINE_MEASURE
+    return json.dumps(rules, sort_keys=True)
 
 
 def group_of(name: str) -> str:
@@ -161,6 +171,8 @@ def model_key(refiner, base: Optional[RefineParams] = None) -> str:
     default = RefineParams()
     other = [f"{f.name}={getattr(base, f.name)}" for f in fields(RefineParams)
              if f.name not in ENGINE_RULES and f.name != "seed" and getattr(base, f.name) != getattr(default, f.name)]
+    if base.outline_weight:
+        other.append(f"outline_measure={OUTLINE_MEASURE}")
     return "|".join([refiner.version, *(f"{k}={getattr(base, k)}" for k in ENGINE_RULES), *other])
 
 
