@@ -20,10 +20,10 @@ and summarises it per mask (a node) and per touching pair (an edge):
   touching masks) no surface evidence supports, per mask: the seam term the search may weigh
   beside SGS-Net's score (``RefineParams.seam_weight``);
 - ``BoundaryEvidence.unsupported_outlines``: how much of the masks' outlines against the uncovered
-  background (more than ``BAND_PX`` off the search's foreground, when it has one) no surface evidence supports, per
-  mask: an object stands off the table or wall behind it (a depth step) or meets it at a concave
-  crease, while a false positive on a textured table is a patch of the table (the outline term,
-  ``RefineParams.outline_weight``);
+  background (more than ``BAND_PX`` off the search's foreground, when it has one) no surface
+  evidence supports, per mask: an object stands off the table or wall behind it (a depth step) or
+  meets it at a concave crease, while a false positive on a textured table is a patch of the table
+  (the outline term, ``RefineParams.outline_weight``);
 - ``BoundaryEvidence.crops``: the map under network crops, for SplitNet (``cfg.split_geo``), whose
   proposals and merge seams then follow the surfaces too.
 
