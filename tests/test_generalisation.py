@@ -241,3 +241,46 @@ def test_the_split_margin_presets_raise_the_split_margin_alone(name):
         ops = ("merge", "delete", "add")
         assert {o: preset.margin_for(o) for o in ops} == {o: shipped.margin_for(o) for o in ops}
         assert preset.margin_for("split") == G.PRESETS[name]["margin"] > shipped.margin_for("split")
+
+
+def test_a_cache_read_with_another_selection_reuses_only_records_of_the_same_initial(tmp_path):
+    """A simulated method's initial is seeded by the frame's place in the selection, which a limit changes: a run
+    on a smaller selection reuses the truth's records (no seed) but refines the simulated method again where the
+    frame's place moved, and reports only its own frames; the first selection again refines nothing."""
+    from rice_engine.refiner import Refiner
+
+    from scenes import box_scene
+
+    frame, gt = box_scene()
+    a, b = ("v0/000000", frame, gt), ("v1/000000", frame, gt)
+    cache = tmp_path / "g.jsonl"
+    refiner = Refiner.load(device="cpu")
+    base = RefineParams(iterations=1, branch=2)
+    methods = ("truth", "uoisnet3d")
+
+    class Counting:
+        version = refiner.version
+
+        def __init__(self):
+            self.calls = 0
+
+        def refine(self, *args, **kw):
+            self.calls += 1
+            return refiner.refine(*args, **kw)
+
+    first = Counting()
+    recs = G.run_records(first, [a, b], "boxes", ("shipped",), methods, G.FOREGROUNDS, base, cache)
+    assert first.calls == 2 * 2 * 2 and len(recs) == 8  # methods × foregrounds × frames
+    assert {r.initial_seed for r in recs if r.method == "uoisnet3d"} == {0, 1}
+    assert {r.initial_seed for r in recs if r.method == "truth"} == {None}
+    moved = Counting()
+    recs = G.run_records(moved, [b], "boxes", ("shipped",), methods, G.FOREGROUNDS, base, cache)
+    assert moved.calls == 2  # uoisnet3d on b, now the selection's first frame, with both foregrounds
+    assert {r.frame for r in recs} == {"v1/000000"} and len(recs) == 4
+    assert {r.initial_seed for r in recs if r.method == "uoisnet3d"} == {0}
+    again = Counting()
+    recs = G.run_records(again, [a, b], "boxes", ("shipped",), methods, G.FOREGROUNDS, base, cache)
+    assert again.calls == 0 and len(recs) == 8
+    report = G.run_generalisation(again, [b], "boxes", base, presets=("shipped",), methods=methods, cache=cache,
+                                  run=False)
+    assert [f["held_out"] for f in report["folds"]] == ["v1"]  # the report of a run in progress: its selection only

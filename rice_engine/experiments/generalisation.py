@@ -94,9 +94,30 @@ class Record:
     # whose meta holds the shipped rules, and ENGINE_RULES), so that other weights, the same weights with
     # recalibrated rules, or another engine rule run again ("": made before 2026-12-24, session 16, never reused)
     model: str = ""
+    # a simulated method's seed: the frame's place in the selection (``initial_segmentation``'s index), which
+    # --limit / --holdout-limit change; None for the methods whose initial does not depend on it (the truth, the
+    # classical segmenter). Records of simulated methods made before 2026-12-25, session 23, lack it and are not
+    # reused: they were keyed by the frame's name alone, so a run with another limit read initials of other seeds
+    initial_seed: Optional[int] = None
 
     def key(self) -> tuple:
-        return (self.dataset, self.frame, self.preset, self.method, self.foreground, self.rules, self.model)
+        return (self.dataset, self.frame, self.preset, self.method, self.foreground, self.rules, self.model,
+                self.initial_seed)
+
+
+SEEDLESS_METHODS = ("truth", "classical")  # their initial segmentation does not depend on the frame's index
+
+
+def seed_key(method: str, index: int) -> Optional[int]:
+    """What a record of ``method`` on the selection's ``index``-th frame carries as its ``initial_seed``."""
+    return None if method in SEEDLESS_METHODS else index
+
+
+def in_selection(records: Iterable["Record"], frames) -> list["Record"]:
+    """The records of the selection ``frames`` ((name, frame, labels), in order), each with the seed its place gives:
+    a cache may hold more frames, or a frame under another seed (a run with another limit)."""
+    place = {name: i for i, (name, *_rest) in enumerate(frames)}
+    return [r for r in records if r.frame in place and r.initial_seed == seed_key(r.method, place[r.frame])]
 
 
 # what the outline term measures, in the cache keys of records made with it on (a preset's rules or the base's):
@@ -202,10 +223,10 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
     # every other frame first, so that an interrupted run has all presets on the same half of the frames
     todo = [(p, m, f, i) for parity in (0, 1) for p in presets for m in methods for f in foregrounds
             for i in range(parity, len(frames), 2)
-            if (dataset, frames[i][0], p, m, f, rules_of(p), model) not in done]
+            if (dataset, frames[i][0], p, m, f, rules_of(p), model, seed_key(m, i)) not in done]
     initials: dict[tuple[str, int], np.ndarray] = {}
-    out = [r for r in done.values() if r.dataset == dataset and r.preset in presets and r.method in methods
-           and r.foreground in foregrounds and _current(r, model)]
+    out = in_selection([r for r in done.values() if r.dataset == dataset and r.preset in presets and r.method in methods
+                        and r.foreground in foregrounds and _current(r, model)], frames)
     try:
         for p, m, f, i in tqdm(todo, desc=f"generalisation {dataset}", unit="refine", disable=not todo):
             name, frame, gt = frames[i]
@@ -217,7 +238,7 @@ def run_records(refiner, frames, dataset: str, presets: Sequence[str], methods: 
             best = res.tree.best(params.use_sgs)
             rec = Record(dataset, group_of(name), name, p, m, f, float(frame_metrics(init, gt)["Fn@.75"]),
                          float(frame_metrics(res.labels, gt)["Fn@.75"]), **path_op_audit(res.tree, best, gt),
-                         rules=rules_of(p), model=model)
+                         rules=rules_of(p), model=model, initial_seed=seed_key(m, i))
             out.append(rec)
             if sink is not None:
                 sink.write(json.dumps(rec.__dict__) + "\n")
@@ -355,12 +376,12 @@ def run_generalisation(refiner, frames, dataset: str, base: RefineParams, *, hol
     else:  # the cache read once, its current records of every dataset
         model = model_key(refiner, base)
         cached = [r for r in _read_cache(cache) if _current(r, model)]
-        recs = [r for r in cached if r.dataset == dataset]
+        recs = in_selection([r for r in cached if r.dataset == dataset], frames)
     recs = complete([r for r in recs if r.preset in presets and r.method in methods], presets)
     hold: list[Record] = []
     for name, fr in holdouts:
         got = (run_records(refiner, fr, name, presets, HOLDOUT_METHODS, FOREGROUNDS, base, cache) if run
-               else [r for r in cached if r.dataset == name])
+               else in_selection([r for r in cached if r.dataset == name], fr))
         hold += complete([r for r in got if r.preset in presets and r.method in HOLDOUT_METHODS], presets)
     folds = lovo(recs, presets, hold)
     per_fold = [headline(f["table"]) for f in folds["folds"]]
