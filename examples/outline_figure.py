@@ -13,11 +13,12 @@ in blue, the foreground's edge in yellow, and the part of the candidate's outlin
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from rice_engine.boundary_evidence import BAND_PX, BoundaryEvidence, _inner_band, _kernel, _paste, _window
+from rice_engine.boundary_evidence import BoundaryEvidence
 from rice_engine.experiments.frames import engine_view, initial_segmentation, labelled_foreground, load_frames
 from rice_engine.graph import Mask, SegGraph
 from rice_engine.image_io import encode_rgb
@@ -27,18 +28,15 @@ MIN_SIZE = 50  # the engine's view of an initial segmentation, as the experiment
 
 
 def panel(rgb: np.ndarray, ev: BoundaryEvidence, m: Mask, labels: np.ndarray, fg: np.ndarray,
-          far, title: str) -> np.ndarray:
-    u = ev._outline(m, labels, far)
+          with_fg: bool, title: str) -> np.ndarray:
+    """``m`` over the dimmed image, the foreground's edge, and the outline band the term measures (red: no
+    evidence, green: evidence above 0.5), against ``fg`` (``with_fg``) or every uncovered pixel."""
+    u = ev._outline(m, labels, ev._far(fg) if with_fg else None)  # the term's value for this one mask
     img = (rgb.astype(np.float32) * 0.45).astype(np.uint8)
     full = m.full(labels.shape)
     img[full] = (0.5 * img[full] + np.array([0, 60, 160])).clip(0, 255).astype(np.uint8)
     img[fg & ~cv2.erode(fg.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)] = (255, 220, 0)
-    win = _window(labels.shape, m.box, BAND_PX + 1)  # the band as BoundaryEvidence._outline measures it
-    bits = _paste(m, win)
-    out = ((cv2.dilate(bits, _kernel(BAND_PX)) > 0) & ~bits.astype(bool)) & (labels[win] == 0)
-    if far is not None:
-        out &= far[win]
-    band = _inner_band(bits, out) & ev.measurable[win]
+    win, band = ev.outline_band(m, labels, fg if with_fg else None)  # the pixels the term measures
     sub, seen = img[win], ev.map[win] > 0.5
     sub[band & ~seen], sub[band & seen] = (255, 40, 40), (40, 255, 40)
     y0, x0, y1, x1 = m.box
@@ -53,13 +51,16 @@ def panel(rgb: np.ndarray, ev: BoundaryEvidence, m: Mask, labels: np.ndarray, fg
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", help="JPEG to write")
-    ap.add_argument("--data", default="../shared/data/ycbv")
+    ap.add_argument("--data", default=str(Path.home() / ".cache/rice/ycbv60"),
+                    help="YCB-Video frames (default: the 60 labelled frames of videos 0000-0002, as "
+                         "docs/generalisation.md fetches them)")
     ap.add_argument("--frame", default="0001/000007")
     ap.add_argument("--method", default="uoisnet3d")
     args = ap.parse_args()
     found = [(i, f, gt) for i, (name, f, gt) in enumerate(load_frames(args.data)) if name == args.frame]
     if not found:
-        ap.error(f"no frame {args.frame} in {args.data}")
+        ap.error(f"no frame {args.frame} in {args.data} (the 60 labelled frames of videos 0000-0002 hold it: "
+                 "docs/generalisation.md says where they come from)")
     i, frame, gt = found[0]
     xyz = frame.point_cloud()
     valid = np.isfinite(xyz).all(2) & (xyz[..., 2] > 0)
@@ -71,8 +72,8 @@ def main() -> int:
         ap.error("the foreground leaves no Add candidate in this frame")
     m = max(cands, key=lambda c: c.area)
     labels = g.replace(list(g.masks) + cands).labels
-    panels = [panel(frame.rgb, ev, m, labels, fg, None, "before: every uncovered pixel"),
-              panel(frame.rgb, ev, m, labels, fg, ev._far(fg), "now: > 3 px off the foreground")]
+    panels = [panel(frame.rgb, ev, m, labels, fg, False, "before: every uncovered pixel"),
+              panel(frame.rgb, ev, m, labels, fg, True, "now: > 3 px off the foreground")]
     h = max(p.shape[0] for p in panels)
     panels = [cv2.copyMakeBorder(p, 0, h - p.shape[0], 0, 6, cv2.BORDER_CONSTANT, value=(255, 255, 255)) for p in panels]
     with open(args.out, "wb") as f:

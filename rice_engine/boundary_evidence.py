@@ -252,16 +252,7 @@ class BoundaryEvidence:
     def _outline(self, m: Mask, labels: np.ndarray, far: Optional[np.ndarray] = None) -> float:
         """``m``'s unsupported outline against the uncovered pixels of ``labels`` (0), only those of them in
         ``far`` (bool H×W: more than ``BAND_PX`` off the search's foreground) when given."""
-        ring = self._rings.get(m.key)
-        if ring is None:
-            win = _window(self.hw, m.box, BAND_PX + 1)
-            bits = _paste(m, win)
-            around = (cv2.dilate(bits, _kernel(BAND_PX)) > 0) & ~bits.astype(bool)
-            ring = self._rings[m.key] = (win, bits.astype(bool), around, int(np.count_nonzero(_inner_band(bits, around))))
-        win, bits, around, n_band = ring
-        out = around & (labels[win] == 0)
-        if far is not None:
-            out &= far[win]
+        win, bits, out, n_band = self._outline_ring(m, labels, far)
         key = (m.key, np.packbits(out).tobytes())
         hit = self._outlines.get(key)
         if hit is None:
@@ -272,6 +263,29 @@ class BoundaryEvidence:
                     hit = (1.0 - seam_support(share, 0.0)) * n_seen / n_band
             self._outlines[key] = hit
         return hit
+
+    def _outline_ring(self, m: Mask, labels: np.ndarray, far: Optional[np.ndarray]
+                      ) -> tuple[tuple[slice, slice], np.ndarray, np.ndarray, int]:
+        """(``m``'s window, its bits there, the part of the ring just outside it that ``_outline`` counts, the size
+        of its whole outline band)."""
+        ring = self._rings.get(m.key)
+        if ring is None:
+            win = _window(self.hw, m.box, BAND_PX + 1)
+            bits = _paste(m, win)
+            around = (cv2.dilate(bits, _kernel(BAND_PX)) > 0) & ~bits.astype(bool)
+            ring = self._rings[m.key] = (win, bits.astype(bool), around, int(np.count_nonzero(_inner_band(bits, around))))
+        win, bits, around, n_band = ring
+        out = around & (labels[win] == 0)
+        if far is not None:
+            out &= far[win]
+        return win, bits, out, n_band
+
+    def outline_band(self, m: Mask, labels: np.ndarray, foreground: Optional[np.ndarray] = None
+                     ) -> tuple[tuple[slice, slice], np.ndarray]:
+        """(``m``'s window, bool there: the outline band pixels that ``unsupported_outlines`` measures for ``m`` in
+        the segmentation ``labels`` with the search's ``foreground``), for pictures of the term."""
+        win, bits, out, _ = self._outline_ring(m, labels, None if foreground is None else self._far(foreground))
+        return win, _inner_band(bits, out) & self.measurable[win]
 
     def _measure(self, band: np.ndarray, win: tuple[slice, slice]) -> tuple[int, float]:
         """For ``band`` (bool, the size of window ``win``): how many of its pixels the map can see a boundary

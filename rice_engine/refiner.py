@@ -271,7 +271,7 @@ class Refiner:
         t = time.perf_counter()
         given_foreground = foreground is not None
         # the Add op's regions, and where the outline term measures (off the foreground: Score does the same)
-        if foreground is None and ("add" in params.ops or (params.outline_weight or 0.0) > 0):
+        if foreground is None and ("add" in params.ops or params.outline_weight > 0):
             foreground = self._estimate_foreground(xyz, valid)
         timings["foreground"] = time.perf_counter() - t
 

@@ -24,8 +24,8 @@ def test_an_add_region_cut_from_a_foreground_past_the_object_has_an_outline_only
     region = Mask.from_full(fg, "add")
     labels = region.full((H, W)).astype(np.int32)
     rgb = np.full((H, W, 3), 128, np.uint8)
-    before = ex.panel(rgb, ev, region, labels, fg, None, "before")
-    now = ex.panel(rgb, ev, region, labels, fg, ev._far(fg), "now")
+    before = ex.panel(rgb, ev, region, labels, fg, False, "before")
+    now = ex.panel(rgb, ev, region, labels, fg, True, "now")
     out = capsys.readouterr().out
     u_before = float(out.split("before: unsupported outline ")[1].split()[0])
     assert u_before > 0.5

@@ -350,7 +350,7 @@ def _run_experiments(args: argparse.Namespace) -> int:
                           methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                           seeds=args.seeds, limit=args.limit, device=args.device, figures_dir=figures_dir,
                           foreground=args.foreground, complete_truth=args.complete_truth,
-                          repeats=3 if args.repeats is None else args.repeats, holdouts=[h for h in args.holdout.split(",") if h.strip()],
+                          repeats=args.repeats, holdouts=[h for h in args.holdout.split(",") if h.strip()],
                           cache=args.cache, holdout_limit=args.holdout_limit, report_only=args.report_only, presets=[p.strip() for p in args.presets.split(",")] if args.presets else None,
                           params=RefineParams(threshold=args.threshold, margin=args.margin, add_margin=args.add_margin,
                                               merge_margin=args.merge_margin, delete_margin=args.delete_margin,

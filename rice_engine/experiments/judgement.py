@@ -80,7 +80,10 @@ def _completion(proposals: list[tuple[str, Any]], truth) -> list:
     return [m for kind, child in proposals if kind == "add-deletenet" for m in child.masks if m.key not in keys]
 
 
-def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, repeats: int = 3,
+REPEATS = 3  # single mistakes of each kind per frame, unless the caller says (rice eval --repeats)
+
+
+def run_prefers_truth(refiner, frames, params: Optional[RefineParams] = None, repeats: int = REPEATS,
                       foreground: str = "estimate", seed: int = 0, complete: bool = False,
                       completion_figure: Optional[Path] = None) -> dict[str, Any]:
     """``repeats`` single mistakes of each kind per frame, plus every SO-Net proposal; with ``complete``

@@ -243,7 +243,7 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
                     device: str = "auto", params: Optional[RefineParams] = None,
                     ablation_method: str = "uoisnet3d", figures_dir: Optional[str] = None,
                     foreground: str = "estimate", holdouts: Sequence[str] = (), complete_truth: bool = False,
-                    repeats: int = 3, cache: Optional[Path] = None, presets: Optional[Sequence[str]] = None,
+                    repeats: Optional[int] = None, cache: Optional[Path] = None, presets: Optional[Sequence[str]] = None,
                     holdout_limit: Optional[int] = None, report_only: bool = False) -> dict[str, Any]:
     from ..refiner import Refiner
 
@@ -262,8 +262,9 @@ def run_experiments(names: Sequence[str], data: str, fmt: str, *, weights: Optio
     if "sota" in names:
         out["sota"] = run_sota(refiner, frames, methods, seed_list, params, foreground=foreground)
     if "prefers-truth" in names:
-        from .judgement import run_prefers_truth
+        from .judgement import REPEATS, run_prefers_truth
 
+        repeats = REPEATS if repeats is None else repeats
         figure = Path(figures_dir) / "prefers_truth_completion.jpg" if complete_truth and figures_dir else None
         out["prefers-truth"] = run_prefers_truth(refiner, frames, params, repeats=repeats, foreground=foreground,
                                                  complete=complete_truth, completion_figure=figure)
